@@ -1,0 +1,32 @@
+# Two commands on a fresh machine with Python 3.11+ and pip: `make demo` and `make test`.
+PYTHON ?= python3
+VENV := .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed
+
+.PHONY: demo test test-slow lint bench clean
+
+$(STAMP): pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --upgrade pip
+	$(PY) -m pip install --quiet -e ".[test]"
+	touch $(STAMP)
+
+demo: $(STAMP)
+	$(PY) experiments/reproduce_paper.py --out results/paper --force
+
+test: $(STAMP) lint
+	$(PY) -m pytest -q
+
+test-slow: $(STAMP)
+	$(PY) -m pytest -q -m slow
+
+lint: $(STAMP)
+	$(VENV)/bin/ruff check piezojax tests experiments
+	$(VENV)/bin/ruff format --check piezojax tests experiments
+
+bench: $(STAMP)
+	$(PY) experiments/bench_simulate.py --out results/bench
+
+clean:
+	rm -rf $(VENV) results .pytest_cache

@@ -1,0 +1,80 @@
+"""piezojax: a differentiable JAX simulator of a piezoelectric actuator with Bouc-Wen hysteresis
+pressing on a deformable object, under a nonlinear observer and a barrier-Lyapunov saturated force
+controller (Flores & Rakotondrabe, IEEE L-CSS 2023). The public API is listed in ``__all__``."""
+
+from .bouc_wen import bouc_wen_rate
+from .closed_loop import (
+    SIGNAL_NAMES,
+    LoopCarry,
+    LoopParams,
+    Scenario,
+    SimSettings,
+    SimulationDiverged,
+    Trajectory,
+    init,
+    prepare,
+    simulate,
+    stage_inputs,
+    step,
+)
+from .controllers import CONTROLLER_KINDS, ControllerGains, check_controller, control_law
+from .metrics import trajectory_metrics
+from .nonsmooth import barrier_ratio, saturation
+from .observer import (
+    InfeasibleObserverError,
+    ObserverGains,
+    check_observer,
+    error_eigenvalues,
+    observer_gain,
+    solve_S,
+)
+from .params import (
+    ForceCoefficients,
+    PlantParams,
+    check_plant,
+    force_coefficients,
+    parameter_set,
+)
+from .signals import Constant, PaperDisturbance, SignalSum, Squdel, Step, SumOfSines
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "CONTROLLER_KINDS",
+    "SIGNAL_NAMES",
+    "Constant",
+    "ControllerGains",
+    "ForceCoefficients",
+    "InfeasibleObserverError",
+    "LoopCarry",
+    "LoopParams",
+    "ObserverGains",
+    "PaperDisturbance",
+    "PlantParams",
+    "Scenario",
+    "SignalSum",
+    "SimSettings",
+    "SimulationDiverged",
+    "Squdel",
+    "Step",
+    "SumOfSines",
+    "Trajectory",
+    "barrier_ratio",
+    "bouc_wen_rate",
+    "check_controller",
+    "check_observer",
+    "check_plant",
+    "control_law",
+    "error_eigenvalues",
+    "force_coefficients",
+    "init",
+    "observer_gain",
+    "parameter_set",
+    "prepare",
+    "saturation",
+    "simulate",
+    "solve_S",
+    "stage_inputs",
+    "step",
+    "trajectory_metrics",
+]

@@ -1,0 +1,441 @@
+r"""The closed loop: plant, observer and controller as one pure step under ``lax.scan``.
+
+``init(params, scenario, settings) -> carry`` and ``step(model, carry, inputs, settings) ->
+(carry, outputs)`` in the spirit of optax's init/update; ``simulate`` scans the step over the time
+grid. Batch with ``jax.vmap`` over any argument but ``settings`` (static, hashable).
+
+Two loop modes (SPEC §5), chosen by ``SimSettings.mode``:
+
+``"paper"``
+    The published Simulink loop: one scan step is one solver step of ``dt`` (Dormand–Prince 5 =
+    ode5 by default). The algebraic loop $v \leftrightarrow \hat h'$ is broken by one-step memories
+    that hold, during the step $t_n \to t_{n+1}$, the value computed at $t_{n-1}$: the plant's $h'$
+    clipped to ±``clip`` ($m_h$) and the observer's clipped $\hat h'$ ($m_{\hat h}$). The plant's
+    $f'$ uses $m_h$; the observer's $\hat f'$ and the controller use $m_{\hat h}$; the observer's
+    $\hat f'$, $\hat h'$ are clipped before integration; and, as in the published wiring (SPEC §3),
+    the controller's "u" input reads $m_h$ instead of the voltage. $v$ is re-evaluated at every
+    stage.
+
+``"sampled"``
+    A digital controller with period ``Ts`` and zero-order hold: at $t_k$ it reads the measured
+    force, the voltage and the observer state, evaluates $\hat h'$ with the previous sample's
+    $v_{k-1}$ (the only value it can know, which breaks the algebraic loop at the controller's
+    period), computes $v_k$ and holds it; plant and observer are integrated exactly as written
+    (no clips, no memories) with ``Ts/dt`` RK substeps in between.
+
+State vector $z = (f, h, u, \hat f, \hat h, \hat\delta, \int e)$; units mN, mN-equivalent, V, …
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import Array
+
+from . import nonsmooth
+from ._pytree import pytree_dataclass
+from .controllers import ControllerGains, control_law
+from .integrate import rk_step, tableau
+from .observer import ObserverGains, observer_gain
+from .params import ForceCoefficients, PlantParams, force_coefficients
+from .plant import force_rate, hysteresis_rate
+
+STATE_NAMES = ("f", "h", "u", "f_hat", "h_hat", "delta_hat", "int_e")
+
+#: Every signal ``simulate`` can return, in the order of the CSV columns.
+SIGNAL_NAMES = (
+    "t", "f", "f_ref", "f_ref_rate", "e", "u", "u_dot", "h", "h_dot", "f_hat", "h_hat",
+    "h_hat_dot", "delta", "delta_hat", "int_e", "sigma1_arg", "sigma1", "sigma2_arg", "sigma2",
+)  # fmt: skip
+
+MODES = ("paper", "sampled")
+
+
+@dataclasses.dataclass(frozen=True)
+class SimSettings:
+    """Static settings of a simulation (hashable: part of the ``jit`` cache key).
+
+    ``t_end`` [s], ``dt`` [s] integration step, ``mode`` "paper" | "sampled", ``method`` "dopri5"
+    | "rk4", ``Ts`` [s] controller period of the sampled mode (a multiple of ``dt``; default
+    ``dt``), ``clip`` the published ±100 rate limit (paper mode), ``checkpoint`` wraps the step in
+    ``jax.checkpoint`` (less memory for long-horizon gradients), ``hoist`` evaluates the signals on
+    the whole grid before the scan (faster; ``False`` evaluates them inside the step, which keeps
+    memory flat for large batches of distinct signals), ``save`` names the returned signals
+    (``None`` = all of ``SIGNAL_NAMES``).
+    """
+
+    t_end: float = 10.0
+    dt: float = 1e-3
+    mode: str = "paper"
+    method: str = "dopri5"
+    Ts: float | None = None
+    clip: float = 100.0
+    checkpoint: bool = False
+    hoist: bool = True
+    save: tuple[str, ...] | None = None
+
+    def __post_init__(self):
+        if self.mode not in MODES:
+            raise ValueError(f"simulation.mode must be one of {MODES}, got {self.mode!r}")
+        tableau(self.method)
+        for name in ("t_end", "dt", "clip"):
+            x = getattr(self, name)
+            if not (isinstance(x, (int, float)) and math.isfinite(x) and x > 0):
+                raise ValueError(f"simulation.{name} must be a number > 0, got {x!r}")
+        if self.Ts is not None:
+            if not (isinstance(self.Ts, (int, float)) and math.isfinite(self.Ts) and self.Ts > 0):
+                raise ValueError(f"simulation.Ts must be a number > 0, got {self.Ts!r}")
+            if self.mode == "paper" and abs(self.Ts - self.dt) > 1e-12 * self.dt:
+                raise ValueError("simulation.Ts applies to mode = 'sampled' only (paper: Ts = dt)")
+            ratio = self.Ts / self.dt
+            if abs(ratio - round(ratio)) > 1e-9 * ratio or round(ratio) < 1:
+                raise ValueError(f"simulation.Ts = {self.Ts} must be a multiple of dt = {self.dt}")
+        n = self.t_end / self.period
+        if abs(n - round(n)) > 1e-9 * n:
+            raise ValueError(
+                f"simulation.t_end = {self.t_end} must be a multiple of the step {self.period}"
+            )
+        if self.save is not None:
+            unknown = set(self.save) - set(SIGNAL_NAMES)
+            if unknown:
+                raise ValueError(f"unknown signals to save {sorted(unknown)}; know {SIGNAL_NAMES}")
+
+    @property
+    def period(self) -> float:
+        """The time between two scan steps (samples): ``dt`` (paper) or ``Ts`` (sampled)."""
+        return self.dt if self.Ts is None else self.Ts
+
+    @property
+    def substeps(self) -> int:
+        return int(round(self.period / self.dt))
+
+    @property
+    def n_steps(self) -> int:
+        """Scan steps; the trajectory has ``n_steps + 1`` samples (t = 0 … t_end)."""
+        return int(round(self.t_end / self.period))
+
+    def replace(self, **kw) -> SimSettings:
+        return dataclasses.replace(self, **kw)
+
+
+@pytree_dataclass
+class LoopParams:
+    """Everything the loop is parametrised by: the true ``plant``, the ``model`` that observer and
+    controller assume (equal to the plant unless studying mismatch), the observer design gains
+    and the controller gains (``controller.kind`` picks the law)."""
+
+    plant: PlantParams
+    model: PlantParams
+    observer: ObserverGains
+    controller: ControllerGains
+
+    @classmethod
+    def create(cls, plant, observer=None, controller=None, model=None) -> LoopParams:
+        return cls(
+            plant=plant,
+            model=plant if model is None else model,
+            observer=ObserverGains.create() if observer is None else observer,
+            controller=ControllerGains.create() if controller is None else controller,
+        )
+
+
+@pytree_dataclass
+class Scenario:
+    """What the loop is asked to do: reference $f^d$ [mN], disturbance $\\delta$ [mN/s] (any
+    signal of ``piezojax.signals``), the plant's initial force ``f0`` [mN] and hysteresis
+    ``h0``, the observer's initial estimates (zero in the letter). The voltage starts at 0."""
+
+    reference: object
+    disturbance: object
+    f0: Array
+    h0: Array
+    f_hat0: Array
+    h_hat0: Array
+    delta_hat0: Array
+
+    @classmethod
+    def create(cls, reference, disturbance, f0=1.5, h0=2.0, f_hat0=0.0, h_hat0=0.0,
+               delta_hat0=0.0, dtype=None) -> Scenario:  # fmt: skip
+        a = lambda x: jnp.asarray(x, dtype=dtype)  # noqa: E731
+        return cls(reference, disturbance, a(f0), a(h0), a(f_hat0), a(h_hat0), a(delta_hat0))
+
+
+@pytree_dataclass
+class LoopModel:
+    """What the step needs, derived once per simulation from ``LoopParams`` (``prepare``)."""
+
+    plant: ForceCoefficients
+    model: ForceCoefficients
+    K: Array
+    gains: ControllerGains
+
+
+@pytree_dataclass
+class LoopCarry:
+    """The scan carry: state ``z`` (``STATE_NAMES``), the loop's memory ``mem`` (paper: $m_h$,
+    $m_{\\hat h}$; sampled: $v_{k-1}$, 0), the step counter ``n`` and ``nonfinite_step`` (first
+    step whose result was not finite, -1 if none; the state is frozen from then on)."""
+
+    z: Array
+    mem: Array
+    n: Array
+    nonfinite_step: Array
+
+
+@pytree_dataclass
+class Trajectory:
+    """Signals on the sample grid (``n_steps + 1`` samples) and the divergence record."""
+
+    signals: dict
+    nonfinite_step: Array
+
+    def __getitem__(self, name: str) -> Array:
+        return self.signals[name]
+
+
+def prepare(params: LoopParams) -> LoopModel:
+    """Hoist the scenario-independent work out of the step: $a_1 \\ldots a_5$ and $K$."""
+    return LoopModel(
+        plant=force_coefficients(params.plant),
+        model=force_coefficients(params.model),
+        K=observer_gain(params.observer),
+        gains=params.controller,
+    )
+
+
+def init(params: LoopParams, scenario: Scenario, settings: SimSettings) -> LoopCarry:
+    """The carry at t = 0 (u = 0, ∫e = 0, memories 0 as Simulink's Memory blocks)."""
+    s = scenario
+    dtype = jnp.result_type(s.f0, s.h0, params.plant.A)
+    zero = jnp.zeros((), dtype)
+    z = jnp.stack([s.f0, s.h0, zero, s.f_hat0, s.h_hat0, s.delta_hat0, zero]).astype(dtype)
+    return LoopCarry(
+        z=z, mem=jnp.zeros(2, dtype), n=jnp.zeros((), jnp.int32),
+        nonfinite_step=jnp.full((), -1, jnp.int32),
+    )  # fmt: skip
+
+
+def stage_inputs(scenario: Scenario, n: Array, settings: SimSettings, dtype) -> dict:
+    """The signals at every stage time of scan step ``n`` (or of an array of steps).
+
+    Leaves have shape ``n.shape + (substeps, stages)``: times
+    $t = n\\,T + j\\,\\Delta t + c_i \\Delta t$.
+    """
+    tab = tableau(settings.method)
+    n = jnp.asarray(n)
+    j = jnp.arange(settings.substeps, dtype=dtype)
+    c = jnp.asarray(tab.c, dtype=dtype)
+    t = (
+        (n.astype(dtype) * settings.substeps)[..., None, None] + j[:, None] + c[None, :]
+    ) * jnp.asarray(settings.dt, dtype)
+    return dict(
+        t=t,
+        f_ref=scenario.reference.value(t).astype(dtype),
+        f_ref_rate=scenario.reference.rate(t).astype(dtype),
+        delta=scenario.disturbance.value(t).astype(dtype),
+    )
+
+
+def _signals(z, v, h_dot, h_hat_dot, w, e, aux, y):
+    f, h, u, fh, hh, dh, ie = (z[i] for i in range(7))
+    return dict(
+        t=w["t"], f=y, f_ref=w["f_ref"], f_ref_rate=w["f_ref_rate"], e=e, u=u, u_dot=v, h=h,
+        h_dot=h_dot, f_hat=fh, h_hat=hh, h_hat_dot=h_hat_dot, delta=w["delta"], delta_hat=dh,
+        int_e=ie, **aux,
+    )  # fmt: skip
+
+
+def _paper_step(m: LoopModel, carry: LoopCarry, w: dict, noise, settings: SimSettings):
+    full_state = m.gains.kind == "blf_full_state"
+    estimate_fb = m.gains.feedback == "estimate"
+    m_h, m_hh = carry.mem[0], carry.mem[1]
+    lim = settings.clip
+    K = m.K
+
+    def field(z, wi):
+        f, h, u, fh, hh, dh, ie = (z[i] for i in range(7))
+        y = f + noise
+        fb = fh if estimate_fb else y
+        e = fb - wi["f_ref"]
+        if full_state:
+            est = dict(h=h, h_rate=m_h, delta=wi["delta"])
+        else:
+            est = dict(h=hh, h_rate=m_hh, delta=dh)
+        v, aux = control_law(
+            m.gains, m.model, e=e, f=fb, u=m_h, f_ref_rate=wi["f_ref_rate"], int_e=ie, **est
+        )
+        h_dot = hysteresis_rate(m.plant, h, v)
+        f_dot = force_rate(m.plant, f, u, v, m_h, h, wi["delta"])
+        eps = fh - y
+        hh_dot = nonsmooth.clip(hysteresis_rate(m.model, hh, v) - K[1] * eps, lim)
+        fh_dot = nonsmooth.clip(force_rate(m.model, fh, u, v, m_hh, hh, dh) - K[0] * eps, lim)
+        dh_dot = -K[2] * eps
+        dz = jnp.stack([f_dot, h_dot, v, fh_dot, hh_dot, dh_dot, y - wi["f_ref"]])
+        return dz, _signals(z, v, h_dot, hh_dot, wi, y - wi["f_ref"], aux, y)
+
+    w0 = jax.tree.map(lambda a: a[0], w)
+    z_new, out = rk_step(field, carry.z, settings.dt, w0, tableau(settings.method))
+    mem_new = jnp.stack([nonsmooth.clip(out["h_dot"], lim), out["h_hat_dot"]])
+    return z_new, mem_new, out
+
+
+def _sampled_step(m: LoopModel, carry: LoopCarry, w: dict, noise, settings: SimSettings):
+    full_state = m.gains.kind == "blf_full_state"
+    estimate_fb = m.gains.feedback == "estimate"
+    K = m.K
+    v_prev = carry.mem[0]
+    z = carry.z
+    f, h, u, fh, hh, dh, ie = (z[i] for i in range(7))
+    wk = jax.tree.map(lambda a: a[0, 0], w)
+    y = f + noise
+    fb = fh if estimate_fb else y
+    e = fb - wk["f_ref"]
+    eps = fh - y
+    hh_dot_est = hysteresis_rate(m.model, hh, v_prev) - K[1] * eps
+    if full_state:
+        est = dict(h=h, h_rate=hysteresis_rate(m.plant, h, v_prev), delta=wk["delta"])
+    else:
+        est = dict(h=hh, h_rate=hh_dot_est, delta=dh)
+    v, aux = control_law(
+        m.gains, m.model, e=e, f=fb, u=u, f_ref_rate=wk["f_ref_rate"], int_e=ie, **est
+    )
+
+    def field(zs, wi):
+        f, h, u, fh, hh, dh, ie = (zs[i] for i in range(7))
+        ys = f + noise
+        h_dot = hysteresis_rate(m.plant, h, v)
+        f_dot = force_rate(m.plant, f, u, v, h_dot, h, wi["delta"])
+        eps = fh - ys
+        hh_dot = hysteresis_rate(m.model, hh, v) - K[1] * eps
+        fh_dot = force_rate(m.model, fh, u, v, hh_dot, hh, dh) - K[0] * eps
+        dz = jnp.stack([f_dot, h_dot, jnp.broadcast_to(v, f.shape), fh_dot, hh_dot,
+                        -K[2] * eps, ys - wi["f_ref"]])  # fmt: skip
+        return dz, None
+
+    tab = tableau(settings.method)
+
+    def substep(zs, wj):
+        return rk_step(field, zs, settings.dt, wj, tab)[0], None
+
+    z_new, _ = jax.lax.scan(substep, z, w)
+    out = _signals(z, v, hysteresis_rate(m.plant, h, v), hh_dot_est, wk, y - wk["f_ref"], aux, y)
+    mem_new = jnp.stack([v, jnp.zeros_like(v)])
+    return z_new, mem_new, out
+
+
+def step(
+    model: LoopModel, carry: LoopCarry, inputs: dict, settings: SimSettings
+) -> tuple[LoopCarry, dict]:
+    """Advance the loop by one sample period; return the new carry and the signals at its start.
+
+    ``inputs`` holds the signals at the stage times of this step (``stage_inputs``) and the
+    measurement ``noise`` [mN] added to f over the step. A step whose new state is not finite
+    is not taken: the state freezes and ``nonfinite_step`` records it.
+    """
+    noise = inputs["noise"]
+    w = {k: v for k, v in inputs.items() if k != "noise"}
+    if settings.mode == "paper":
+        z_new, mem_new, out = _paper_step(model, carry, w, noise, settings)
+    else:
+        z_new, mem_new, out = _sampled_step(model, carry, w, noise, settings)
+    alive = carry.nonfinite_step < 0
+    ok = jnp.all(jnp.isfinite(z_new)) & jnp.all(jnp.isfinite(mem_new))
+    keep = alive & ok
+    new = LoopCarry(
+        z=jnp.where(keep, z_new, carry.z),
+        mem=jnp.where(keep, mem_new, carry.mem),
+        n=carry.n + 1,
+        nonfinite_step=jnp.where(alive & ~ok, carry.n, carry.nonfinite_step),
+    )
+    names = SIGNAL_NAMES if settings.save is None else settings.save
+    return new, {k: out[k] for k in names}
+
+
+@jax.jit(static_argnames=("settings",))
+def _simulate(params: LoopParams, scenario: Scenario, settings: SimSettings, noise) -> Trajectory:
+    dtype = jnp.result_type(params.plant.A, scenario.f0)
+    model = prepare(params)
+    carry = init(params, scenario, settings)
+    N = settings.n_steps
+    steps = jnp.arange(N + 1, dtype=jnp.int32)
+    noise = jnp.zeros(N + 1, dtype) if noise is None else jnp.asarray(noise, dtype)
+
+    def body(c, x):
+        n, nz = x[0], x[1]
+        inp = x[2] if settings.hoist else stage_inputs(scenario, n, settings, dtype)
+        return step(model, c, dict(inp, noise=nz), settings)
+
+    if settings.checkpoint:
+        body = jax.checkpoint(body)
+    if settings.hoist:
+        grid = stage_inputs(scenario, steps, settings, dtype)
+        xs = (steps, noise, grid)
+    else:
+        xs = (steps, noise, None)
+    head = jax.tree.map(lambda a: a[:N], xs)
+    tail = jax.tree.map(lambda a: a[N], xs)
+    carry, out = jax.lax.scan(body, carry, head)
+    # The last sample (t = t_end): evaluate the step's outputs from the final state.
+    _, last = body(carry, tail)
+    signals = jax.tree.map(lambda a, b: jnp.concatenate([a, b[None]]), out, last)
+    return Trajectory(signals=signals, nonfinite_step=carry.nonfinite_step)
+
+
+class SimulationDiverged(RuntimeError):
+    """The closed loop's state became non-finite; the message says when and what."""
+
+
+def simulate(
+    params: LoopParams,
+    scenario: Scenario,
+    settings: SimSettings = SimSettings(),
+    noise: Array | None = None,
+    check: bool = True,
+) -> Trajectory:
+    """Simulate the closed loop on $t \\in [0, t_\\text{end}]$; samples every ``settings.period``.
+
+    ``noise``: optional measurement noise [mN], shape ``(n_steps + 1,)``, held over each step.
+    Pure and jitted; ``vmap`` and ``grad`` through it freely. With ``check=True`` and concrete
+    (untraced) results, a divergence raises ``SimulationDiverged`` saying when and what; under
+    a transformation (or with ``check=False``) read ``traj.nonfinite_step`` (-1 = finite).
+    """
+    traj = _simulate(params, scenario, settings, noise)
+    if check and not isinstance(traj.nonfinite_step, jax.core.Tracer):
+        check_finite(traj, params, settings)
+    return traj
+
+
+def check_finite(traj: Trajectory, params: LoopParams, settings: SimSettings) -> None:
+    """Raise ``SimulationDiverged`` if ``traj`` records a non-finite step (unbatched only)."""
+    bad = np.asarray(traj.nonfinite_step)
+    if bad.ndim or int(bad) < 0:
+        if bad.ndim and np.any(bad >= 0):
+            idx = np.flatnonzero(bad.reshape(-1) >= 0)
+            raise SimulationDiverged(
+                f"{idx.size} of {bad.size} simulations became non-finite (first: batch index "
+                f"{idx[0]} at step {int(bad.reshape(-1)[idx[0]])})"
+            )
+        return
+    n = int(bad)
+    t = n * settings.period
+    sig = {k: np.asarray(v)[n] for k, v in traj.signals.items()}
+    last = ", ".join(f"{k} = {sig[k]:.4g}" for k in ("f", "e", "u", "u_dot", "h") if k in sig)
+    why = []
+    if "e" in traj.signals:
+        e = np.abs(np.asarray(traj.signals["e"])[: n + 1])
+        l = float(params.controller.l)
+        over = np.flatnonzero(e >= l)
+        if params.controller.kind.startswith("blf") and over.size:
+            why.append(
+                f"|e| first reached the barrier l = {l} at t = {over[0] * settings.period:.4g} s, "
+                "where (l^2 - e^2) changes sign and the law pushes the wrong way"
+            )
+    why.append(f"try a smaller dt (now {settings.dt}) or check the gains")
+    raise SimulationDiverged(
+        f"the closed loop became non-finite in the step from t = {t:.6g} s (step {n}); "
+        f"last finite values: {last}; " + "; ".join(why)
+    )

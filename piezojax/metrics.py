@@ -1,0 +1,45 @@
+"""Scalar figures of merit of a trajectory (pure JAX: usable inside losses and under vmap).
+
+Integrals use the trapezoidal rule on the sample grid. Units: iae mN·s, ise mN²·s, errors mN,
+voltages V, rates V/s, times s.
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+from jax import Array
+
+from .closed_loop import Trajectory
+
+
+def trapezoid(y: Array, t: Array) -> Array:
+    """$\\int y\\,dt$ by the trapezoidal rule along the last axis."""
+    return jnp.sum(0.5 * (y[..., 1:] + y[..., :-1]) * jnp.diff(t, axis=-1), axis=-1)
+
+
+def trajectory_metrics(traj: Trajectory, l: Array, after: float = 1.0) -> dict[str, Array]:
+    """``iae`` $\\int|e|dt$, ``ise`` $\\int e^2 dt$, ``max_abs_e``, ``max_abs_e_after_1s`` (after
+    ``after`` s), ``u_min``, ``u_max``, ``max_abs_u_dot``, ``peak_delta_hat``, ``barrier_held``
+    ($|e| < l$ at every sample), ``first_violation_time`` (first t with $|e| \\ge l$, inf if none),
+    ``finite`` (the simulation never went non-finite)."""
+    t, e, u = traj["t"], traj["e"], traj["u"]
+    ae = jnp.abs(e)
+    late = t >= after - 1e-9
+    violated = ae >= l
+    first = jnp.where(jnp.any(violated), t[jnp.argmax(violated)], jnp.inf)
+    out = dict(
+        iae=trapezoid(ae, t),
+        ise=trapezoid(e * e, t),
+        max_abs_e=jnp.max(ae),
+        max_abs_e_after_1s=jnp.max(jnp.where(late, ae, 0.0)),
+        u_min=jnp.min(u),
+        u_max=jnp.max(u),
+        barrier_held=~jnp.any(violated),
+        first_violation_time=first,
+        finite=traj.nonfinite_step < 0,
+    )
+    if "u_dot" in traj.signals:
+        out["max_abs_u_dot"] = jnp.max(jnp.abs(traj["u_dot"]))
+    if "delta_hat" in traj.signals:
+        out["peak_delta_hat"] = jnp.max(jnp.abs(traj["delta_hat"]))
+    return out
