@@ -22,8 +22,9 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
-from .closed_loop import LoopParams, Scenario, SimSettings
+from .closed_loop import MODES, LoopParams, Scenario, SimSettings
 from .controllers import CONTROLLER_KINDS, FEEDBACKS, GAIN_NAMES, ControllerGains, check_controller
+from .integrate import TABLEAUX
 from .observer import ObserverGains, check_observer, k_o_for_K3
 from .params import PHYSICAL_NAMES, PlantParams, check_plant, parameter_set
 from .signals import Constant, PaperDisturbance, Squdel, Step, SumOfSines
@@ -140,7 +141,11 @@ def _signal(section: str, table: dict, kinds, dtype):
 
 def parse_config(raw: dict) -> Config:
     """Validate a TOML mapping and build the loop's pytrees (see the module docstring)."""
-    _check_keys("config", raw, SECTIONS)
+    for s, table in raw.items():
+        if s not in SECTIONS:
+            raise ConfigError(f"unknown section [{s}]; allowed sections: {', '.join(SECTIONS)}")
+        if not isinstance(table, dict):
+            raise ConfigError(f"'{s}' must be a table (a [{s}] section), got {table!r}")
     for s in ("plant", "reference", "disturbance"):
         if s not in raw:
             raise ConfigError(f"missing section [{s}]")
@@ -157,6 +162,11 @@ def parse_config(raw: dict) -> Config:
             "jax.config.update('jax_enable_x64', True) first (the CLI does), or set dtype = 'float32'"
         )
     dtype = jnp.dtype(sim["dtype"])
+    for k, allowed in (("mode", MODES), ("method", tuple(TABLEAUX))):
+        if not isinstance(sim[k], str) or sim[k] not in allowed:
+            raise ConfigError(
+                f"'simulation.{k}' must be one of {', '.join(allowed)}, got {sim[k]!r}"
+            )
     for k in ("t_end", "dt", "clip"):
         _number("simulation", k, sim[k], positive=True)
     if sim["Ts"] is not None:
@@ -216,6 +226,11 @@ def parse_config(raw: dict) -> Config:
     ini = dict(raw.get("initial", {}))
     _check_keys("initial", ini, tuple(_INITIAL_KEYS))
     ini = dict(_INITIAL_KEYS, **ini)
+    if not isinstance(ini["allow_outside_barrier"], bool):
+        raise ConfigError(
+            "'initial.allow_outside_barrier' must be true or false, "
+            f"got {ini['allow_outside_barrier']!r}"
+        )
     for k in ("f", "h", "f_hat", "h_hat", "delta_hat"):
         _number("initial", k, ini[k])
     scenario = Scenario.create(reference, disturbance, ini["f"], ini["h"], ini["f_hat"],

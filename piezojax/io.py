@@ -18,6 +18,10 @@ from collections.abc import Iterator, Mapping, Sequence
 import numpy as np
 
 
+_UMASK = os.umask(0)
+os.umask(_UMASK)
+
+
 class OutputExistsError(FileExistsError):
     """The output directory exists and ``force`` was not given."""
 
@@ -32,6 +36,7 @@ def atomic_path(path: str | os.PathLike) -> Iterator[pathlib.Path]:
     tmp = pathlib.Path(tmp)
     try:
         yield tmp
+        os.chmod(tmp, 0o666 & ~_UMASK)  # mkstemp makes 0600; give the usual permissions
         os.replace(tmp, path)
     finally:
         if tmp.exists():

@@ -31,7 +31,8 @@ def trajectory_metrics(traj: Trajectory, l: Array, after: float = 1.0) -> dict[s
         iae=trapezoid(ae, t),
         ise=trapezoid(e * e, t),
         max_abs_e=jnp.max(ae),
-        max_abs_e_after_1s=jnp.max(jnp.where(late, ae, 0.0)),
+        # NaN (JSON null) when the run ends before ``after``: no data is not perfect tracking
+        max_abs_e_after_1s=jnp.where(jnp.any(late), jnp.max(jnp.where(late, ae, 0.0)), jnp.nan),
         u_min=jnp.min(u),
         u_max=jnp.max(u),
         barrier_held=~jnp.any(violated),
