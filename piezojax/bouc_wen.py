@@ -10,5 +10,5 @@ from jax.typing import ArrayLike
 
 
 def bouc_wen_rate(h: ArrayLike, v: ArrayLike, A: ArrayLike, B: ArrayLike, Gamma: ArrayLike):
-    r"""$h' = A v - B |v| h - \Gamma v |h|$; $|\cdot|$ differentiated as $\operatorname{sgn}$."""
+    r"""$h' = A v - B |v| h - \Gamma v |h|$; $|\cdot|$ differentiated as $\operatorname{sgn}$ (1 at 0, see ``nonsmooth``)."""
     return A * v - B * jnp.abs(v) * h - Gamma * v * jnp.abs(h)

@@ -3,14 +3,15 @@ r"""The non-smooth primitives of the closed loop, each with its gradient convent
 Everything that has a kink or a singularity lives here so that its derivative is defined in one
 place and tested once (``tests/test_nonsmooth.py``):
 
-- $|x|$: ``jnp.abs``; JAX's derivative is $\operatorname{sgn}(x)$, i.e. 0 at $x = 0$ (a valid
-  subgradient).
+- $|x|$: ``jnp.abs``; JAX differentiates it as $\operatorname{sgn}(x)$ away from 0 and gives 1
+  at $x = 0$ (jax 0.10): a valid subgradient, always finite.
 - the saturation $\sigma_{L,M}$ of SPEC §3: $C^1$, derivative 1 on $|s| \le L$ and
   $\operatorname{sech}^2(c(|s| - L))$ outside; both branches are finite everywhere, so a plain
   ``where`` is NaN-safe.
 - the barrier ratio $e/(l^2 - e^2)$: singular at $|e| = l$; computed with the "double where" trick
   so that neither the value nor the gradient is ever NaN; the violation is reported separately.
-- the ±100 clip of the published model: derivative 1 inside, 0 outside.
+- the ±100 clip of the published model: derivative 1 inside, 0 outside, 1/2 exactly at the
+  bound (JAX's convention for ties).
 - the sign of the sliding-mode baseline, optionally smoothed to $\tanh(s/\epsilon)$.
 """
 

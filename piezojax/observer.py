@@ -52,7 +52,8 @@ def solve_S(g: ObserverGains) -> Array:
     The Lyapunov-like equation is linear in $S$: with row-major vectorisation,
     $(\theta I_9 + \Lambda^\top \otimes I_3 + I_3 \otimes \Lambda^\top)\,\mathrm{vec}(S)
     = \mathrm{vec}(C^\top C)$, a 9×9 solve that JAX differentiates. At the nominal gains $S$ is
-    badly conditioned (condition number ≈ 6.5e4), so use float64 when its value matters.
+    badly conditioned (condition number ≈ 6.5e4), so use float64 when its value matters. Exactly
+    on the boundary $k_o l_o = \theta^3$ the 9×9 system is singular and the result is not finite.
     """
     Lam = lambda_matrix(g.l_o, g.k_o)
     eye3 = jnp.eye(3, dtype=Lam.dtype)

@@ -1,0 +1,395 @@
+"""The closed loop against an independent solver, its convergence in dt, batching, compilation
+caching, and what happens past the barrier (SPEC §3-§5).
+
+The reference for the ``sampled`` mode is written here from SPEC §5 in plain Python/SciPy: at
+each sample $t_k = k T_s$ the controller reads $f$, $u$ and the observer, evaluates $\\hat h'$
+with the previous sample's $v_{k-1}$ (0 at $k = 0$), computes $v_k$ and holds it; plant and
+observer are then integrated by ``scipy.integrate.solve_ivp`` (DOP853, rtol = atol = 1e-12) on
+$[t_k, t_k + T_s]$ with the signals evaluated as continuous functions of t.
+"""
+
+import dataclasses
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy.integrate import solve_ivp
+
+from piezojax import (
+    ControllerGains,
+    LoopParams,
+    ObserverGains,
+    PaperDisturbance,
+    Scenario,
+    SimSettings,
+    SimulationDiverged,
+    Squdel,
+    SumOfSines,
+    observer_gain,
+    parameter_set,
+    simulate,
+    trajectory_metrics,
+)
+from piezojax.signals import Constant
+
+STATES = ("f", "h", "u", "f_hat", "h_hat", "delta_hat", "int_e")
+
+# A smooth disturbance [mN/s] for the smooth-within-intervals scenarios.
+SINES = dict(amplitudes=(0.5, 0.3), omegas=(2.0, 5.0), phases=(0.1, 0.4), offset=1.0)
+
+
+# --- an independent implementation of the sampled loop ---------------------------------------
+
+
+def _coefficients(P):
+    d = {k: float(getattr(P, k)) for k in ("alpha1", "alpha2", "d_p", "p", "c_ob", "k_ob")}
+    e2 = d["alpha2"] + d["p"] * d["c_ob"]
+    e1 = d["alpha1"] + d["p"] * d["k_ob"]
+    return dict(a1=e1 / e2, a2=d["d_p"] * d["c_ob"] / e2, a3=d["d_p"] * d["k_ob"] / e2,
+                a4=d["c_ob"] / e2, a5=d["k_ob"] / e2, A=float(P.A), B=float(P.B),
+                G=float(P.Gamma))  # fmt: skip
+
+
+def _bouc_wen(c, h, v):
+    return c["A"] * v - c["B"] * abs(v) * h - c["G"] * v * abs(h)
+
+
+def _sat(s, L, M):
+    if abs(s) <= L:
+        return s
+    c = math.pi / (2 * (M - L))
+    return math.copysign(L + math.tanh(c * (abs(s) - L)) / c, s)
+
+
+def _squdel(t, kappa=0.09):
+    s, c = math.sin(t), math.cos(t)
+    d = c * c + kappa**2 * s * s
+    return c / math.sqrt(d) + 1.0, -(kappa**2) * s / (d * math.sqrt(d))
+
+
+def _sines(t):
+    a, w, p = SINES["amplitudes"], SINES["omegas"], SINES["phases"]
+    return SINES["offset"] + sum(
+        ai * math.sin(wi * t + pi) for ai, wi, pi in zip(a, w, p, strict=True)
+    )
+
+
+def _paper_disturbance(t, t_mid, G=1.0):
+    """SPEC §4 with the pulse level of the interval that contains ``t_mid`` (the jumps are on
+    the sample grid, so within an interval the disturbance is the smooth $G(2\\cos t + 1)$ plus
+    a constant)."""
+    level = 2.0 if 5.5 <= t_mid < 6.5 else (-2.0 if 6.5 <= t_mid < 7.5 else 0.0)
+    return G * (2 * math.cos(t) + 1 + level)
+
+
+def sampled_reference(params, disturbance, z0, Ts, n_samples):
+    """States at $t_k$, $k = 0 \\ldots$ ``n_samples``, and the held $v_k$; ``disturbance(t,
+    t_mid)``; the reference is the nominal squdel. Model = plant here (no mismatch)."""
+    cp, cm = _coefficients(params.plant), _coefficients(params.model)
+    g = {k: float(getattr(params.controller, k)) for k in ("l", "k1", "k2", "L1", "M1", "L2", "M2")}
+    K1, K2, K3 = (float(x) for x in observer_gain(params.observer))
+    z = np.array(z0, dtype=float)
+    v_prev = 0.0
+    zs, vs = [z.copy()], []
+    for k in range(n_samples):
+        tk = k * Ts
+        f, h, u, fh, hh, dh, ie = z
+        fd, fd_rate = _squdel(tk)
+        e, eps = f - fd, fh - f
+        hh_rate = _bouc_wen(cm, hh, v_prev) - K2 * eps  # with v_{k-1}: breaks the loop
+        gap = g["l"] ** 2 - e * e
+        s1 = _sat(-gap * g["k1"] * e, g["L1"], g["M1"])
+        s2 = _sat(-g["k2"] * e / gap, g["L2"], g["M2"])
+        ff = cm["a1"] * f - cm["a3"] * u + cm["a4"] * hh_rate + cm["a5"] * hh + fd_rate
+        v = (s1 + s2 + ff - dh) / cm["a2"]
+        t_mid = tk + 0.5 * Ts
+
+        def rhs(t, s, v=v, t_mid=t_mid):
+            f, h, u, fh, hh, dh, ie = s
+            h_rate = _bouc_wen(cp, h, v)
+            eps = fh - f
+            hh_rate = _bouc_wen(cm, hh, v) - K2 * eps
+            return [
+                -cp["a1"] * f + cp["a2"] * v + cp["a3"] * u - cp["a4"] * h_rate - cp["a5"] * h
+                + disturbance(t, t_mid),
+                h_rate,
+                v,
+                -cm["a1"] * fh + cm["a2"] * v + cm["a3"] * u - cm["a4"] * hh_rate - cm["a5"] * hh
+                + dh - K1 * eps,
+                hh_rate,
+                -K3 * eps,
+                f - _squdel(t)[0],
+            ]  # fmt: skip
+
+        sol = solve_ivp(rhs, (tk, tk + Ts), z, method="DOP853", rtol=1e-12, atol=1e-12)
+        assert sol.success, sol.message
+        z = sol.y[:, -1]
+        v_prev = v
+        zs.append(z.copy())
+        vs.append(v)
+    return np.array(zs), np.array(vs)
+
+
+def _states(traj):
+    return np.stack([np.asarray(traj[n]) for n in STATES], axis=1)
+
+
+def _without_gamma(P):
+    """Set 1 with Gamma = 0: then, with v held, the only non-smooth term of the vector field
+    ($\\Gamma v |h|$, kinked where h or $\\hat h$ crosses 0) is gone, and the ODE is analytic
+    within each sample interval."""
+    return dataclasses.replace(P, Gamma=jnp.zeros_like(P.Gamma))
+
+
+def _smooth_scenario():
+    return Scenario.create(Squdel.create(), SumOfSines.create(**SINES))
+
+
+Z0 = [1.5, 2.0, 0.0, 0.0, 0.0, 0.0, 0.0]  # SPEC §4's initial state
+
+
+# --- 1. agreement with solve_ivp --------------------------------------------------------------
+
+
+def test_sampled_mode_matches_solve_ivp_when_smooth():
+    """Ts = 10 ms, DOPRI5 substeps of 1 ms, 2 s (before the squdel's fast front at 3π/2, where
+    the nominal gains make the 10 ms loop very sensitive, see the nominal test below)."""
+    params = LoopParams.create(_without_gamma(parameter_set(1)))
+    st = SimSettings(t_end=2.0, dt=1e-3, Ts=1e-2, mode="sampled")
+    traj = simulate(params, _smooth_scenario(), st)
+    half = simulate(params, _smooth_scenario(), st.replace(dt=5e-4))
+    ref, v_ref = sampled_reference(params, lambda t, _: _sines(t), Z0, st.Ts, st.n_steps)
+    z, z_half = _states(traj), _states(half)
+    # DOPRI5 is 5th order: the error of the 1 ms run is |z(dt) - z(dt/2)| * 32/31 (Richardson);
+    # 4x that covers a pre-asymptotic constant. scipy's own error: rtol = atol = 1e-12 per
+    # interval over 200 intervals, at most ~2e-10 of the state's scale.
+    scale = np.maximum(1.0, np.abs(ref).max(axis=0))
+    tol = 4 * np.abs(z - z_half).max(axis=0) + 2e-10 * scale
+    err = np.abs(z - ref).max(axis=0)
+    assert np.all(err <= tol), dict(zip(STATES, zip(err, tol, strict=True), strict=True))
+    assert err.max() < 1e-9  # i.e. the two implementations agree to ~1e-10 (measured 8e-11)
+    # v is a function of the state at the sample, with slope ~ k2/(l^2 a2) ~ 290 (V/s)/mN
+    np.testing.assert_allclose(np.asarray(traj["u_dot"])[:-1], v_ref, atol=300 * tol.max())
+
+
+def test_sampled_mode_matches_solve_ivp_with_hysteresis_kinks():
+    """The same with set 1's Gamma: h and h-hat cross 0 inside intervals (Gamma v |h| kinks),
+    where fixed-step DOPRI5 is only locally O(dt^2 * 2 Gamma |v h'|) ~ 1e-7 per crossing."""
+    params = LoopParams.create(parameter_set(1))
+    st = SimSettings(t_end=2.0, dt=1e-3, Ts=1e-2, mode="sampled")
+    traj = simulate(params, _smooth_scenario(), st)
+    ref, _ = sampled_reference(params, lambda t, _: _sines(t), Z0, st.Ts, st.n_steps)
+    crossings = np.sum(np.diff(np.sign(ref[:, [1, 4]]), axis=0) != 0)
+    assert crossings >= 2  # the kinks this test is about do occur
+    err = np.abs(_states(traj) - ref).max(axis=0)
+    # measured 1e-6 ... 5e-6 (about 10 kinks' local errors, propagated by the stable loop)
+    assert err.max() < 2e-5, dict(zip(STATES, err, strict=True))
+
+
+def test_sampled_mode_nominal_paper_scenario_matches_solve_ivp():
+    """The nominal scenario (PaperDisturbance with its jumps, set 1) in sampled mode, Ts = 5 ms
+    (the BLF's linearised rate near e = 0 is k2/l^2 + k1 l^2 ~ 290 1/s, so Ts < 2/290 s keeps the
+    sampled loop stable; at Ts = 10 ms it is chaotic-sensitive near the front at t = 3π/2).
+
+    The disturbance jumps at 5.5, 6.5, 7.5 s fall on the grid. The fixed-step loop evaluates
+    δ at the stage times, so the last stage (c = 1, weight b6 = 11/84) of the substep ending at
+    a jump already sees the new level: a first-order error b6 · dt · |Δδ| = 5.2e-4 mN for the
+    Δδ = −4 jump at 6.5 s (the reference integrates the continuous ODE). So: the error is
+    bounded by that, and halves with dt.
+    """
+    params = LoopParams.create(parameter_set(1))
+    sc = Scenario.create(Squdel.create(), PaperDisturbance.create(1.0))
+    st = SimSettings(t_end=10.0, dt=1e-3, Ts=5e-3, mode="sampled")
+    traj = simulate(params, sc, st)
+    half = simulate(params, sc, st.replace(dt=5e-4))
+    ref, _ = sampled_reference(params, _paper_disturbance, Z0, st.Ts, st.n_steps)
+    jump = 11 / 84 * st.dt * 4.0
+    err = np.abs(_states(traj) - ref)
+    err_half = np.abs(_states(half) - ref)
+    before = int(round(5.5 / st.Ts))
+    # before the first jump only the Gamma kinks act (see the test above)
+    assert err[:before].max() < 2e-5  # (the sample at 5.5 s already carries the jump error)
+    # after it, within 3 jump errors (measured 1.0 ... 2.0 for f, h, u, f-hat, h-hat). The
+    # observer turns an f error into a delta-hat error through K3/K1 = 7.6 (measured 8.0 jumps).
+    tol = np.full(7, 3 * jump)
+    tol[STATES.index("delta_hat")] *= float(observer_gain(params.observer)[2]
+                                             / observer_gain(params.observer)[0])  # fmt: skip
+    assert np.all(err.max(axis=0) < tol), err.max(axis=0) / jump
+    # first order in dt: halving dt halves the jump error (the kinks' O(dt^2) part is 100x less)
+    ratio = err[before:, 0].max() / err_half[before:, 0].max()
+    assert 1.8 < ratio < 2.2, ratio
+
+
+# --- 2. convergence order in dt ---------------------------------------------------------------
+
+
+@pytest.mark.parametrize("method, order", [("rk4", 4), ("dopri5", 5)])
+def test_sampled_mode_convergence_order(method, order):
+    """Ts fixed at 10 ms, substep dt = Ts/1, /2, /4, /8; v is held and Gamma = 0, so the ODE is
+    analytic between samples and the global error is C dt^p. Successive differences
+    d_i = |z(dt_i) - z(dt_i/2)| then shrink by 2^p: p_obs = log2(d_i / d_{i+1})."""
+    params = LoopParams.create(_without_gamma(parameter_set(1)))
+    sc = _smooth_scenario()
+    base = SimSettings(t_end=2.0, Ts=1e-2, dt=1e-2, mode="sampled", method=method)
+    runs = [_states(simulate(params, sc, base.replace(dt=1e-2 / 2**i))) for i in range(4)]
+    d = [np.abs(a - b).max() for a, b in zip(runs[:-1], runs[1:], strict=True)]
+    # roundoff floor: ~1e-14 * scale (17) * 1600 substeps ~ 3e-10 << smallest difference
+    assert d[-1] > 1e-8 if order == 4 else d[-1] > 1e-10, d
+    p_obs = np.log2(np.array(d[:-1]) / np.array(d[1:]))
+    # h = 10 ms is already asymptotic (|lambda h| ~ 0.2 for the observer's fastest pole): allow
+    # +-0.4 around the nominal order for the next-order term
+    assert np.all(np.abs(p_obs - order) < 0.4), p_obs
+
+
+def test_paper_mode_is_first_order_in_dt():
+    """The published loop uses one-step memories of h', so it is a sampled-data system whose
+    period is dt: its result moves O(dt) as dt halves (SPEC §5), and little in absolute terms."""
+    params = LoopParams.create(parameter_set(1))
+    sc = Scenario.create(Squdel.create(), PaperDisturbance.create(1.0))
+    runs = []
+    for i in range(3):
+        st = SimSettings(t_end=3.0, dt=1e-3 / 2**i)
+        runs.append(_states(simulate(params, sc, st))[:: 2**i])  # on the 1 ms grid
+    late = int(0.5 / 1e-3)
+    d_all = [np.abs(a - b).max(axis=0) for a, b in zip(runs[:-1], runs[1:], strict=True)]
+    d_late = [np.abs(a - b)[late:].max(axis=0) for a, b in zip(runs[:-1], runs[1:], strict=True)]
+    # Start-up: the memories start at 0 while the true h' is large, and the ±100 clips act, for
+    # a few steps; f moves by ~0.09 mN around t = 4 ms (1 ms -> 0.5 ms). After it, by < 1e-3
+    # mN (measured 8e-4), against a 2 mN reference.
+    assert d_all[0][0] < 0.15, d_all[0]
+    assert d_late[0][0] < 2e-3, d_late[0]
+    # The error is C1 dt + C2 dt^2 + ..., so the ratio of successive differences lies in [2, 4]
+    # (pre-asymptotic) and tends to 2. The outputs f, f-hat, delta-hat are first order already
+    # (measured 1.8 ... 2.0); u and h carry an offset from the start-up in the direction
+    # d_p u - h that f does not see (measured ratio 2.9 -> 2.6 -> ... as dt halves), and the
+    # integral of e is second order (ratio 4).
+    outputs = [STATES.index(n) for n in ("f", "f_hat", "delta_hat")]
+    assert 1.6 < d_all[0][0] / d_all[1][0] < 2.5
+    ratio = d_late[0] / d_late[1]
+    assert np.all((ratio[outputs] > 1.6) & (ratio[outputs] < 2.5)), ratio
+    assert np.all((ratio > 1.6) & (ratio < 4.4)), ratio
+
+
+# --- 3. vmap equals a loop ---------------------------------------------------------------------
+
+
+def test_vmap_equals_python_loop():
+    """One batch varying the parameter set (plant = model), k1, k2, theta and the disturbance
+    gain at once."""
+    cases = [(1, 120.0, 100.0, 8.8, 1.0), (4, 80.0, 100.0, 8.8, 3.0),
+             (1, 160.0, 60.0, 9.5, 0.5), (4, 120.0, 140.0, 8.0, 2.0)]  # fmt: skip
+    params, scenarios = [], []
+    for n, k1, k2, theta, G in cases:
+        params.append(
+            LoopParams.create(
+                parameter_set(n),
+                observer=ObserverGains.create(theta),
+                controller=ControllerGains.create(k1=k1, k2=k2),
+            )
+        )
+        scenarios.append(Scenario.create(Squdel.create(), PaperDisturbance.create(G)))
+    st = SimSettings(t_end=2.0)
+    loop = [simulate(p, s, st) for p, s in zip(params, scenarios, strict=True)]
+    stack = lambda xs: jax.tree.map(lambda *a: jnp.stack(a), *xs)  # noqa: E731
+    batched = jax.vmap(lambda p, s: simulate(p, s, st))(stack(params), stack(scenarios))
+    for i, one in enumerate(loop):
+        for name in ("f", "e", "u", "h", "h_hat", "delta_hat", "sigma2"):
+            # same arithmetic, batched: XLA may vectorise transcendentals differently (a few
+            # ulps), amplified by a stable loop over 2000 steps -> 1e-11 relative of the scale
+            a, b = np.asarray(batched[name])[i], np.asarray(one[name])
+            np.testing.assert_allclose(a, b, rtol=0, atol=1e-11 * max(1.0, np.abs(b).max()))
+        assert int(batched.nonfinite_step[i]) == -1
+    # and the batch really differs between members (the test is not vacuous)
+    assert np.abs(np.asarray(batched["f"])[0] - np.asarray(batched["f"])[1]).max() > 1e-2
+
+
+# --- 4. no recompilation on new values ---------------------------------------------------------
+
+
+def test_new_parameter_values_do_not_recompile():
+    from piezojax.closed_loop import _simulate
+
+    st = SimSettings(t_end=0.5)
+    sc = Scenario.create(Squdel.create(), PaperDisturbance.create(1.0))
+    simulate(LoopParams.create(parameter_set(1)), sc, st)
+    size = _simulate._cache_size()
+    outs = []
+    for n, k1, G in ((1, 130.0, 2.0), (2, 90.0, 1.0), (3, 120.0, 0.5), (4, 60.0, 3.0)):
+        p = LoopParams.create(parameter_set(n), controller=ControllerGains.create(k1=k1))
+        s = Scenario.create(Squdel.create(kappa=0.1), PaperDisturbance.create(G), f0=1.6)
+        outs.append(np.asarray(simulate(p, s, st)["f"]))
+    assert _simulate._cache_size() == size
+    assert np.abs(outs[0] - outs[1]).max() > 1e-3  # new values were used
+    # a new static setting does compile (the counter works)
+    simulate(LoopParams.create(parameter_set(1)), sc, st.replace(t_end=0.25))
+    assert _simulate._cache_size() == size + 1
+
+
+# --- 8. past the barrier: finite or reported, never silent NaN ---------------------------------
+
+
+def _never_silent_nan(traj):
+    finite = all(np.all(np.isfinite(np.asarray(v))) for v in traj.signals.values())
+    assert finite or int(traj.nonfinite_step) >= 0
+
+
+@pytest.mark.parametrize("mode", ["sampled", "paper"])
+def test_estimate_feedback_leaves_the_barrier_and_stays_finite(mode):
+    """The letter's (36) as printed (f-hat in e and in a1 f): e(0) = f-hat(0) - f^d(0) = -2 is
+    outside (-l, l), (l^2 - e^2) < 0 flips both saturations and the loop runs away. SPEC §6.5
+    quotes f(10) ≈ -100 mN, u(10) ≈ -363 V: that is the clean (sampled, Ts = dt = 1 ms) loop;
+    the published wiring runs away further (f(10) ≈ -750 mN). Both stay finite."""
+    params = LoopParams.create(parameter_set(1), controller=ControllerGains.create(
+        feedback="estimate"))  # fmt: skip
+    sc = Scenario.create(Squdel.create(), PaperDisturbance.create(1.0))
+    traj = simulate(params, sc, SimSettings(mode=mode))
+    _never_silent_nan(traj)
+    assert int(traj.nonfinite_step) == -1
+    m = trajectory_metrics(traj, params.controller.l)
+    assert not bool(m["barrier_held"])
+    # the measured e leaves (-l, l) within the first 0.1 s (the controller's e is outside at 0)
+    assert float(m["first_violation_time"]) < 0.1
+    if mode == "sampled":  # SPEC quotes these to 2-3 digits
+        assert float(traj["f"][-1]) == pytest.approx(-100.0, rel=0.01)
+        assert float(traj["u"][-1]) == pytest.approx(-363.0, rel=0.01)
+    else:
+        assert float(traj["f"][-1]) < -100.0
+
+
+@pytest.mark.parametrize("f0", [2.0 + 0.65, 3.0, -1.0])  # at the barrier, beyond it, far below
+def test_start_outside_barrier_finite_or_reported(f0):
+    params = LoopParams.create(parameter_set(1))
+    sc = Scenario.create(Squdel.create(), PaperDisturbance.create(1.0), f0=f0)
+    st = SimSettings(t_end=2.0, dt=1e-3, Ts=2e-3, mode="sampled")
+    try:
+        traj = simulate(params, sc, st)
+    except SimulationDiverged:
+        traj = simulate(params, sc, st, check=False)
+        assert int(traj.nonfinite_step) >= 0
+    _never_silent_nan(traj)
+    assert not bool(trajectory_metrics(traj, params.controller.l)["barrier_held"])
+    assert np.all(np.isfinite(np.asarray(traj["sigma2_arg"])))
+
+
+def test_overflow_is_reported_not_silent():
+    """A disturbance of 1e300 mN/s overflows the state in the first steps; e^2 = inf makes the
+    barrier's (l^2 - e^2) = -inf and e/(l^2 - e^2) NaN. The step is refused, recorded, and
+    ``simulate`` raises."""
+    params = LoopParams.create(parameter_set(1))
+    sc = Scenario.create(Squdel.create(), Constant.create(1e300))
+    st = SimSettings(t_end=0.5)
+    with pytest.raises(SimulationDiverged, match="non-finite"):
+        simulate(params, sc, st)
+    traj = simulate(params, sc, st, check=False)
+    n = int(traj.nonfinite_step)
+    assert 0 <= n < 10
+    # the state froze at the last finite one: every returned signal is finite
+    for name, val in traj.signals.items():
+        assert np.all(np.isfinite(np.asarray(val))), name
+    assert not bool(trajectory_metrics(traj, params.controller.l)["finite"])
+    # under vmap the same is reported per member, and check_finite-style raising happens outside
+    batched = jax.vmap(lambda G: simulate(params, Scenario.create(
+        Squdel.create(), Constant.create(G)), st))(jnp.array([1.0, 1e300]))  # fmt: skip
+    np.testing.assert_array_equal(np.asarray(batched.nonfinite_step) >= 0, [False, True])

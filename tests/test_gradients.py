@@ -1,0 +1,90 @@
+"""Gradients through the full 10 s closed loop (paper mode, nominal scenario) against central
+finite differences, and checkpointed against plain reverse mode (STYLE.md, "Tests")."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from piezojax import (
+    ControllerGains,
+    LoopParams,
+    ObserverGains,
+    PaperDisturbance,
+    Scenario,
+    SimSettings,
+    Squdel,
+    parameter_set,
+    simulate,
+    trajectory_metrics,
+)
+
+NAMES = ("k1", "k2", "theta", "A", "B", "Gamma")
+K_O = float(ObserverGains.create().k_o)  # held fixed while theta moves
+X0 = np.array([120.0, 100.0, 8.8, 0.40648, 0.40648, 0.00833])
+
+
+def _ise(x, settings):
+    """ISE = $\\int_0^{10} e^2 dt$ (trapezoid) as a function of (k1, k2, θ, A, B, Γ); A, B, Γ
+    change in plant and model together (one parameter set feeds all three, as in Fig. 7)."""
+    k1, k2, theta, A, B, G = (x[i] for i in range(6))
+    P = dataclasses.replace(parameter_set(1), A=A, B=B, Gamma=G)
+    params = LoopParams.create(
+        P,
+        observer=ObserverGains(theta=theta, l_o=jnp.asarray(10.2), k_o=jnp.asarray(K_O)),
+        controller=ControllerGains.create(k1=k1, k2=k2),
+    )
+    sc = Scenario.create(Squdel.create(), PaperDisturbance.create(1.0))
+    traj = simulate(params, sc, settings)
+    return trajectory_metrics(traj, params.controller.l)["ise"]
+
+
+def test_grad_matches_central_differences_10s():
+    st = SimSettings()  # the nominal 10 s, 1 ms, DOPRI5 paper loop
+    x0 = jnp.asarray(X0)
+    grad = np.asarray(jax.jit(jax.grad(lambda x: _ise(x, st)))(x0))
+    # Central differences with a relative step h = 1e-6 |x_i|: the truncation error
+    # h^2 |L'''|/6 is ~1e-12 relative; the roundoff error eps |L| / h ~ 1e-16 / 1e-6 = 1e-10
+    # relative to L (the loss is a sum of 1e4 float64 terms: a few 1e-16 relative). A larger
+    # step would also straddle more of the loss's kinks (the |v| and clip corners crossed by
+    # the 10 000 steps move with the parameters), a smaller one would lose digits.
+    h = 1e-6 * np.abs(X0)
+    pts = np.concatenate([X0 + np.diag(h), X0 - np.diag(h)])
+    vals = np.asarray(jax.jit(jax.vmap(lambda x: _ise(x, st)))(jnp.asarray(pts)))
+    fd = (vals[:6] - vals[6:]) / (2 * h)
+    L = float(_ise(x0, st))
+    # FD noise floor ~ 1e2 eps |L| / h; the gradients span 3 orders of magnitude (|dL/dk1| ~
+    # 1.6e-5, |dL/dB| ~ 2e-2), so compare each to its own size: measured agreement 1e-9 ... 7e-8
+    # relative (the largest for Gamma, whose |h| kinks move with it); bound 1e-6.
+    noise = 1e2 * np.finfo(float).eps * abs(L) / h
+    for i, name in enumerate(NAMES):
+        assert np.isfinite(grad[i]), name
+        assert abs(grad[i] - fd[i]) <= 1e-6 * abs(fd[i]) + 10 * noise[i], (name, grad[i], fd[i])
+    assert np.all(grad != 0.0)  # every parameter does reach the loss
+
+
+def test_checkpointed_and_plain_gradients_agree():
+    st = SimSettings(t_end=10.0)
+    x0 = jnp.asarray(X0)
+    plain = jax.jit(jax.grad(lambda x: _ise(x, st)))(x0)
+    ckpt = jax.jit(jax.grad(lambda x: _ise(x, st.replace(checkpoint=True))))(x0)
+    # the same operations, recomputed in the backward pass: equal to roundoff (measured ~1e-15
+    # relative); 1e-10 allows XLA to fuse the recomputation differently
+    np.testing.assert_allclose(ckpt, plain, rtol=1e-10, atol=0)
+
+
+def test_sampled_mode_gradient_finite_and_matches_fd():
+    """A shorter sampled-mode run (the clean loop has no clips: kinks only at |v|, |h|)."""
+    st = SimSettings(t_end=2.0, dt=1e-3, Ts=2e-3, mode="sampled")
+    x0 = jnp.asarray(X0)
+    grad = np.asarray(jax.jit(jax.grad(lambda x: _ise(x, st)))(x0))
+    h = 1e-6 * np.abs(X0)
+    pts = np.concatenate([X0 + np.diag(h), X0 - np.diag(h)])
+    vals = np.asarray(jax.jit(jax.vmap(lambda x: _ise(x, st)))(jnp.asarray(pts)))
+    fd = (vals[:6] - vals[6:]) / (2 * h)
+    noise = 1e2 * np.finfo(float).eps * abs(float(_ise(x0, st))) / h
+    assert np.all(np.isfinite(grad))
+    # measured: 1e-9 ... 1e-8 relative, but 3e-6 for Gamma (h crosses 0 inside intervals, and
+    # where it does moves with Gamma: FD straddles those kinks); bound 1e-5
+    np.testing.assert_array_less(np.abs(grad - fd), 1e-5 * np.abs(fd) + 10 * noise)
