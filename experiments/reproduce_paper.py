@@ -42,8 +42,12 @@ def _log(msg: str) -> None:
 # Runs
 
 
-def run_config(name: str, *, mode: str = "paper", dt: float | None = None, check: bool = True):
-    """Load ``configs/<name>.toml``, optionally switch to the sampled loop or change dt, simulate.
+def run_config(
+    name: str, *, mode: str = "paper", dt: float | None = None, check: bool = True,
+    wiring: str = "published",
+):  # fmt: skip
+    """Load ``configs/<name>.toml``, optionally switch to the sampled loop, change dt or (paper
+    mode) wire the controller's "u" input to the voltage instead of the published h', simulate.
 
     Returns ``(config, signals as NumPy, trajectory, Lemma-5/observer warnings raised on load)``.
     """
@@ -60,71 +64,10 @@ def run_config(name: str, *, mode: str = "paper", dt: float | None = None, check
         st = st.replace(dt=dt)
     if mode == "sampled":
         st = st.replace(mode="sampled", Ts=st.dt)
+    st = st.replace(wiring=wiring)
     traj = pj.simulate(cfg.params, cfg.scenario, st, check=check)
     sig = {k: np.asarray(v) for k, v in traj.signals.items()}
     return cfg, sig, traj, [str(w.message) for w in caught]
-
-
-def paper_loop_with_voltage_wire(params, scenario, settings, wire: str = "voltage"):
-    r"""The paper loop of ``closed_loop`` (SPEC §5) with one wire selectable: the controller's
-    "u" input reads the delayed, clipped plant $h'$ ($m_h$, ``wire="published"``) or the voltage
-    $u$ (``wire="voltage"``, what eq. (36) says). ``controller.feedback`` is honoured as in
-    ``closed_loop`` ("estimate": $\hat f$ in e and in $a_1 f$). Everything else (memories,
-    clips, dopri5, stage-wise re-evaluation of v) is the published loop. Used only to isolate the mis-wiring;
-    the library's ``simulate`` is the reference for ``wire="published"``.
-    """
-    import jax.numpy as jnp
-    import numpy as np
-
-    import piezojax as pj
-    from piezojax.integrate import rk_step, tableau
-
-    tab = tableau(settings.method)
-    plant = pj.force_coefficients(params.plant)
-    model = pj.force_coefficients(params.model)
-    K = pj.observer_gain(params.observer)
-    g = params.controller
-    lim = settings.clip
-    dtype = jnp.result_type(params.plant.A, scenario.f0)
-    N = settings.n_steps
-    grid = pj.stage_inputs(scenario, jnp.arange(N + 1), settings, dtype)
-    grid = jax.tree.map(lambda a: a[:, 0], grid)  # paper mode: one substep per scan step
-
-    def hr(c, h, v):
-        return pj.bouc_wen_rate(h, v, c.A, c.B, c.Gamma)
-
-    def fr(c, f, u, v, h_rate, h, delta):
-        return -c.a1 * f + c.a2 * v + c.a3 * u - c.a4 * h_rate - c.a5 * h + delta
-
-    def body(carry, w):
-        z, m_h, m_hh = carry
-
-        def field(z, wi):
-            f, h, u, fh, hh, dh, ie = (z[i] for i in range(7))
-            e = f - wi["f_ref"]
-            fb = fh if g.feedback == "estimate" else f
-            u_in = u if wire == "voltage" else m_h
-            v, _ = pj.control_law(g, model, e=fb - wi["f_ref"], f=fb, u=u_in, h=hh, h_rate=m_hh,
-                                  delta=dh,
-                                  f_ref_rate=wi["f_ref_rate"], int_e=ie)  # fmt: skip
-            h_dot = hr(plant, h, v)
-            f_dot = fr(plant, f, u, v, m_h, h, wi["delta"])
-            eps = fh - f
-            hh_dot = jnp.clip(hr(model, hh, v) - K[1] * eps, -lim, lim)
-            fh_dot = jnp.clip(fr(model, fh, u, v, m_hh, hh, dh) - K[0] * eps, -lim, lim)
-            dz = jnp.stack([f_dot, h_dot, v, fh_dot, hh_dot, -K[2] * eps, e])
-            return dz, dict(f=f, e=e, u=u, h_dot=h_dot, hh_dot=hh_dot)
-
-        z_new, out = rk_step(field, z, settings.dt, w, tab)
-        return (z_new, jnp.clip(out["h_dot"], -lim, lim), out["hh_dot"]), out
-
-    z0 = pj.init(params, scenario, settings).z
-    zero = jnp.zeros((), dtype)
-    (zN, _, _), out = jax.jit(lambda z0: jax.lax.scan(body, (z0, zero, zero), grid))(z0)
-    t = np.asarray(grid["t"][:, 0])
-    sig = {k: np.asarray(out[k]) for k in ("f", "e", "u")}
-    sig["t"] = t
-    return sig
 
 
 # --------------------------------------------------------------------------------------------
@@ -339,11 +282,10 @@ def markdown(res: dict) -> str:
     L += ["", "## (c) Errata demonstrations (SPEC §6)", "",
           "**Eq. (36) as printed** (`configs/paper_eq36_printed.toml`: f̂ in e and in a1 f; "
           f"e(0) = f̂(0) − f^d(0) = {e36['e0']:g}, outside (−l, l)). SPEC §6.5: f(10) ≈ −100 mN, "
-          "u(10) ≈ −363 V. (The loop copy with the published wire reproduces `simulate` here to "
-          f"{e36['copy_check_max_abs_df']:.1e} mN.)", "",
+          "u(10) ≈ −363 V.", "",
           "| loop | non-finite | f(10) [mN] | u(10) [V] | max abs e after 1 s [mN] |",
           "|---|---|---|---|---|"]  # fmt: skip
-    names = dict(paper="paper mode (published wire)", paper_voltage_wire="paper loop, voltage wire",
+    names = dict(paper="paper mode (published wire)", paper_voltage_wire="paper mode, voltage wire",
                  sampled="sampled mode (clean)")  # fmt: skip
     for k, label in names.items():
         v = e36[k]
@@ -353,17 +295,16 @@ def markdown(res: dict) -> str:
     L.append("")
     w = er["wiring"]
     L += ["**The published mis-wiring** (controller's \"u\" input = delayed, clipped plant h' "
-          "instead of the voltage u). Isolated with a copy of the paper loop that changes only "
-          "that wire (with the published wire the copy reproduces `simulate` to "
-          f"{w['copy_check_max_abs_df']:.1e} mN):", "",
+          "instead of the voltage u), isolated with `SimSettings(wiring=\"voltage\")`, which "
+          "changes only that wire:", "",
           "| comparison | quantity | value | SPEC |", "|---|---|---|---|",
-          f"| Fig. 2, paper loop: published wire vs voltage wire | max abs Δf [mN] | "
+          f"| Fig. 2, paper mode: published wire vs voltage wire | max abs Δf [mN] | "
           f"{w['fig2_max_df_wire_only']:.4f} | 0.12 |",
           f"| Fig. 2: paper mode vs sampled mode (wire + loop breaking + clips) | max abs Δf "
           f"[mN] | {w['fig2_max_df_paper_vs_sampled']:.4f} | |",
           f"| Fig. 9, SMC+FF, ∫abs e over 10 s, published wire (paper mode) | mN·s | "
           f"{w['smc_iae_published']:.4f} | 0.90 |",
-          f"| Fig. 9, SMC+FF, paper loop with the voltage wire | mN·s | "
+          f"| Fig. 9, SMC+FF, paper mode with the voltage wire | mN·s | "
           f"{w['smc_iae_voltage']:.4f} | 2.71 |",
           f"| Fig. 9, SMC+FF, sampled mode | mN·s | {w['smc_iae_sampled']:.4f} | |",
           ""]  # fmt: skip
@@ -493,13 +434,12 @@ def main(argv: list[str] | None = None) -> int:
     _log("errata: eq. (36) as printed")
     c36, s36, tr36, _ = run_config("paper_eq36_printed", check=False)
     _, s36_s, tr36_s, _ = run_config("paper_eq36_printed", mode="sampled", check=False)
-    s36_v = paper_loop_with_voltage_wire(c36.params, c36.scenario, c36.settings, "voltage")
+    _, s36_v, tr36_v, _ = run_config("paper_eq36_printed", wiring="voltage", check=False)
     e0 = float(c36.scenario.f_hat0) - float(c36.scenario.reference.value(0.0))
-    s36_p = paper_loop_with_voltage_wire(c36.params, c36.scenario, c36.settings, "published")
-    e36 = dict(e0=e0, copy_check_max_abs_df=float(np.max(np.abs(s36_p["f"] - s36["f"]))))
+    e36 = dict(e0=e0)
     for key, s_, bad in (
         ("paper", s36, int(np.asarray(tr36.nonfinite_step))),
-        ("paper_voltage_wire", s36_v, -1 if np.all(np.isfinite(s36_v["f"])) else 0),
+        ("paper_voltage_wire", s36_v, int(np.asarray(tr36_v.nonfinite_step))),
         ("sampled", s36_s, int(np.asarray(tr36_s.nonfinite_step))),
     ):
         late = np.abs(s_["e"][s_["t"] >= 1.0])
@@ -516,15 +456,11 @@ def main(argv: list[str] | None = None) -> int:
 
     # Errata: the published wiring vs the voltage.
     _log("errata: published wiring vs the voltage u")
-    copy_pub = paper_loop_with_voltage_wire(cfg.params, cfg.scenario, cfg.settings, "published")
-    nom_v = paper_loop_with_voltage_wire(cfg.params, cfg.scenario, cfg.settings, "voltage")
-    smc = g3_cfg["SMC+FF"]
-    smc_v = paper_loop_with_voltage_wire(smc.params, smc.scenario, smc.settings, "voltage")
+    _, nom_v, _, _ = run_config("paper", wiring="voltage")
+    _, smc_v, _, _ = run_config("fig8_smc_ff", wiring="voltage")
     iae = lambda s: float(plots.derived_signal(s, "int_abs_e")[-1])  # noqa: E731
-    n = len(copy_pub["f"])  # = len(nom["f"]): both log the start of steps 0 .. n_steps
     res["errata"]["wiring"] = dict(
-        copy_check_max_abs_df=float(np.max(np.abs(copy_pub["f"] - nom["f"][:n]))),
-        fig2_max_df_wire_only=float(np.max(np.abs(nom_v["f"] - nom["f"][:n]))),
+        fig2_max_df_wire_only=float(np.max(np.abs(nom_v["f"] - nom["f"]))),
         fig2_max_df_paper_vs_sampled=float(np.max(np.abs(nom_s["f"] - nom["f"]))),
         smc_iae_published=iae(g3["SMC+FF"]),
         smc_iae_voltage=iae({"t": smc_v["t"], "e": smc_v["e"]}),

@@ -53,6 +53,7 @@ SIGNAL_NAMES = (
 )  # fmt: skip
 
 MODES = ("paper", "sampled")
+WIRINGS = ("published", "voltage")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -65,7 +66,9 @@ class SimSettings:
     ``jax.checkpoint`` (less memory for long-horizon gradients), ``hoist`` evaluates the signals on
     the whole grid before the scan (faster; ``False`` evaluates them inside the step, which keeps
     memory flat for large batches of distinct signals), ``save`` names the returned signals
-    (``None`` = all of ``SIGNAL_NAMES``).
+    (``None`` = all of ``SIGNAL_NAMES``), ``wiring`` (paper mode only) "published" feeds the
+    controller's "u" input from the delayed, clipped plant h' as the published model does
+    (SPEC §3), "voltage" from the voltage u as the equations say (the sampled mode always does).
     """
 
     t_end: float = 10.0
@@ -77,6 +80,7 @@ class SimSettings:
     checkpoint: bool = False
     hoist: bool = True
     save: tuple[str, ...] | None = None
+    wiring: str = "published"
 
     def __post_init__(self):
         if self.mode not in MODES:
@@ -99,6 +103,8 @@ class SimSettings:
             raise ValueError(
                 f"simulation.t_end = {self.t_end} must be a multiple of the step {self.period}"
             )
+        if self.wiring not in WIRINGS:
+            raise ValueError(f"simulation.wiring must be one of {WIRINGS}, got {self.wiring!r}")
         if self.save is not None:
             unknown = set(self.save) - set(SIGNAL_NAMES)
             if unknown:
@@ -240,13 +246,28 @@ def stage_inputs(scenario: Scenario, n: Array, settings: SimSettings, dtype) -> 
     )
 
 
-def _signals(z, v, h_dot, h_hat_dot, w, e, aux, y):
+def _signals(z, v, h_dot, h_hat_dot, w, aux):
+    """The recorded signals: true force f and tracking error e = f - f^d (the controller sees the
+    measurement f + noise, or f_hat with feedback = "estimate")."""
     f, h, u, fh, hh, dh, ie = (z[i] for i in range(7))
+    e = f - w["f_ref"]
     return dict(
-        t=w["t"], f=y, f_ref=w["f_ref"], f_ref_rate=w["f_ref_rate"], e=e, u=u, u_dot=v, h=h,
+        t=w["t"], f=f, f_ref=w["f_ref"], f_ref_rate=w["f_ref_rate"], e=e, u=u, u_dot=v, h=h,
         h_dot=h_dot, f_hat=fh, h_hat=hh, h_hat_dot=h_hat_dot, delta=w["delta"], delta_hat=dh,
         int_e=ie, **aux,
     )  # fmt: skip
+
+
+def _materialize(pred: Array, x):
+    """``x`` unchanged, behind a ``lax.cond`` that XLA cannot fuse through (performance only).
+
+    XLA:CPU fuses a whole Dormand-Prince step into elementwise loops that recompute every shared
+    subexpression once per consumer: the control law (two tanh, two divides) once per state
+    component, and each stage once per later stage. Passing the law's output and each stage's
+    derivative through a conditional on an always-true, run-time ``pred`` (the step counter, not
+    batched under ``vmap``) makes them materialize once; the values are untouched.
+    """
+    return jax.lax.cond(pred, lambda a: a, lambda a: jax.tree.map(jnp.zeros_like, a), x)
 
 
 def _paper_step(m: LoopModel, carry: LoopCarry, w: dict, noise, settings: SimSettings):
@@ -255,9 +276,14 @@ def _paper_step(m: LoopModel, carry: LoopCarry, w: dict, noise, settings: SimSet
     m_h, m_hh = carry.mem[0], carry.mem[1]
     lim = settings.clip
     K = m.K
+    pred = carry.n >= 0
+    # The published wiring feeds the controller's "u" input from m_h (SPEC §3).
+    u_in = (lambda u: u) if settings.wiring == "voltage" else (lambda u: m_h)
 
+    # The state travels through the stages as a tuple of 7 scalars (under vmap: 7 contiguous
+    # batch vectors), not a stacked (7,) array; see _materialize for why v and dz are barriered.
     def field(z, wi):
-        f, h, u, fh, hh, dh, ie = (z[i] for i in range(7))
+        f, h, u, fh, hh, dh, ie = z
         y = f + noise
         fb = fh if estimate_fb else y
         e = fb - wi["f_ref"]
@@ -266,19 +292,22 @@ def _paper_step(m: LoopModel, carry: LoopCarry, w: dict, noise, settings: SimSet
         else:
             est = dict(h=hh, h_rate=m_hh, delta=dh)
         v, aux = control_law(
-            m.gains, m.model, e=e, f=fb, u=m_h, f_ref_rate=wi["f_ref_rate"], int_e=ie, **est
+            m.gains, m.model, e=e, f=fb, u=u_in(u), f_ref_rate=wi["f_ref_rate"], int_e=ie, **est
         )
+        v = _materialize(pred, v)
         h_dot = hysteresis_rate(m.plant, h, v)
         f_dot = force_rate(m.plant, f, u, v, m_h, h, wi["delta"])
         eps = fh - y
         hh_dot = nonsmooth.clip(hysteresis_rate(m.model, hh, v) - K[1] * eps, lim)
         fh_dot = nonsmooth.clip(force_rate(m.model, fh, u, v, m_hh, hh, dh) - K[0] * eps, lim)
         dh_dot = -K[2] * eps
-        dz = jnp.stack([f_dot, h_dot, v, fh_dot, hh_dot, dh_dot, y - wi["f_ref"]])
-        return dz, _signals(z, v, h_dot, hh_dot, wi, y - wi["f_ref"], aux, y)
+        dz = _materialize(pred, (f_dot, h_dot, v, fh_dot, hh_dot, dh_dot, y - wi["f_ref"]))
+        return dz, _signals(z, v, h_dot, hh_dot, wi, aux)
 
     w0 = jax.tree.map(lambda a: a[0], w)
-    z_new, out = rk_step(field, carry.z, settings.dt, w0, tableau(settings.method))
+    z0 = tuple(carry.z[i] for i in range(7))
+    z_new, out = rk_step(field, z0, settings.dt, w0, tableau(settings.method))
+    z_new = jnp.stack(z_new)
     mem_new = jnp.stack([nonsmooth.clip(out["h_dot"], lim), out["h_hat_dot"]])
     return z_new, mem_new, out
 
@@ -322,7 +351,7 @@ def _sampled_step(m: LoopModel, carry: LoopCarry, w: dict, noise, settings: SimS
         return rk_step(field, zs, settings.dt, wj, tab)[0], None
 
     z_new, _ = jax.lax.scan(substep, z, w)
-    out = _signals(z, v, hysteresis_rate(m.plant, h, v), hh_dot_est, wk, y - wk["f_ref"], aux, y)
+    out = _signals(z, v, hysteresis_rate(m.plant, h, v), hh_dot_est, wk, aux)
     mem_new = jnp.stack([v, jnp.zeros_like(v)])
     return z_new, mem_new, out
 

@@ -173,3 +173,12 @@ def test_sampled_mode_does_not_match_fig2(nominal, shared_data):
     ok = idx >= 0
     miss = np.abs(np.asarray(traj["f"])[idx[ok]] - y[ok]).max()
     assert miss > 0.05, miss  # measured 0.127, against the paper mode's 3e-7
+
+
+def test_voltage_wiring_setting_agrees_with_independent_loop(nominal, references):
+    """``SimSettings(wiring="voltage")`` changes exactly the controller's "u" wire."""
+    params, _ = nominal
+    sc = Scenario.create(Squdel.create(), PaperDisturbance.create(1.0))
+    traj = simulate(params, sc, SimSettings(wiring="voltage"))
+    # same arithmetic as the "published" comparison above: roundoff only
+    np.testing.assert_allclose(references["voltage"], np.asarray(traj["f"]), rtol=0, atol=1e-12)
