@@ -78,3 +78,15 @@ __all__ = [
     "step",
     "trajectory_metrics",
 ]
+
+# Identification (issue 3): the generic engine, the three models, records and fit configs.
+from .fit_config import load_fit_config  # noqa: E402
+from .id_models import DISPLACEMENT, FORCE, OSCILLATOR, force_combinations, force_physical  # noqa: E402
+from .identify import FitError, FitOptions, FitResult, Model, ParamSpec, Record, fit, predict  # noqa: E402
+from .records import load_record  # noqa: E402
+
+__all__ += [
+    "DISPLACEMENT", "FORCE", "OSCILLATOR", "FitError", "FitOptions", "FitResult", "Model",
+    "ParamSpec", "Record", "fit", "force_combinations", "force_physical", "load_fit_config",
+    "load_record", "predict",
+]  # fmt: skip

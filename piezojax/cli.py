@@ -229,6 +229,8 @@ def run_simulate(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+from . import cli_identify  # noqa: E402,F401  (registers fit, predict)
+
 # --------------------------------------------------------------------------------------------
 # Entry point
 

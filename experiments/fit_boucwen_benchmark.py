@@ -1,0 +1,144 @@
+"""README results 2 and 4: the Bouc-Wen benchmark (Noël & Schoukens), and the same fit with
+``scipy.optimize.least_squares`` (finite-difference Jacobian).
+
+Fit m, c, k, A, B, Gamma (and the initial state) on periods 1-2 of the training multisine
+(configs/fit_boucwen_benchmark.toml, generic start). Because all five periods are identical,
+held-out error is measured as SPEC §7 asks: the RMSE between the fitted model's and the
+true-parameter model's free runs (a) on the training input's periods 3-5 and (b) on an
+independent random-phase multisine (5-150 Hz, 50 N RMS, 8192 samples, two periods simulated,
+the second scored). Also: the measured-data RMSE on periods 3-5 of both the fitted and the
+true model (the noise floor, about 7.4e-6 m).
+
+Then result 4: scipy's least_squares (trf, 2-point finite differences, x_scale="jac") on the
+same residual function (the same compiled JAX simulation, the same unconstrained coordinates and
+start); wall time and final cost of both. Skip it with --no-scipy.
+
+    python experiments/fit_boucwen_benchmark.py --out results/fit_boucwen_benchmark
+"""
+
+import argparse
+import dataclasses
+import pathlib
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+jax.config.update("jax_enable_x64", True)
+
+from piezojax.fit_config import load_fit_config  # noqa: E402
+from piezojax.identify import Record, _Problem, fit, predict  # noqa: E402
+from piezojax.io import prepare_output_dir, write_json  # noqa: E402
+from piezojax.records import load_record  # noqa: E402
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+TRUE = dict(m=2.0, c=10.0, k=5e4, A=5e4, B=800.0, Gamma=-1100.0, y0=0.0, yd0=0.0, z0=0.0)
+P = 8192
+PUBLISHED = [("best state-space neural models", 7.5e-6), ("dynoNet", 4.5e-5),
+             ("NFIR local model network", 1.6e-4)]  # fmt: skip
+
+
+def multisine(n, fs, seed, f_lo=5.0, f_hi=150.0, rms=50.0):
+    rng = np.random.default_rng(seed)
+    k = np.arange(1, n // 2)
+    f = k * fs / n
+    spec = np.zeros(n // 2 + 1, complex)
+    band = (f >= f_lo) & (f <= f_hi)
+    spec[k[band]] = np.exp(1j * rng.uniform(0, 2 * np.pi, band.sum()))
+    u = np.fft.irfft(spec, n)
+    return u * rms / np.std(u)
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", type=pathlib.Path, required=True)
+    ap.add_argument("--force", action="store_true")
+    ap.add_argument("--no-scipy", action="store_true")
+    args = ap.parse_args()
+    out = prepare_output_dir(args.out, force=args.force)
+    cfg = load_fit_config(ROOT / "configs" / "fit_boucwen_benchmark.toml")
+    d = cfg.data
+    full = load_record(d.file, time=d.time, input=d.input, output=d.output, units=d.units,
+                       model_units=dict(time="s", input="N", output="m"))  # fmt: skip
+    train = full.window(d.t_start, d.t_end)
+    opts = dataclasses.replace(cfg.options, progress=False)
+    sim = dict(method=opts.method, substeps=opts.substeps, sampling=opts.sampling)
+    res = fit(cfg.model, [train], cfg.specs, opts)
+    p = res.scalar_params()
+
+    # (a) periods 3-5 of the training input; both models start from the fitted state at t = 0
+    y_fit = predict(cfg.model, p, full, **sim)
+    y_true = predict(cfg.model, dict(TRUE, y0=p["y0"], yd0=p["yd0"], z0=p["z0"]), full, **sim)
+    held = np.arange(full.t.size) >= 2 * P
+    rms = lambda e: float(np.sqrt(np.mean(e**2)))  # noqa: E731
+    a_model = rms(y_fit[held] - y_true[held])
+    a_meas_fit = rms(y_fit[held] - full.y[held])
+    a_meas_true = rms(y_true[held] - full.y[held])
+    # (b) an independent multisine, two periods from rest, the second scored
+    u = np.tile(multisine(P, 750.0, seed=2024), 2)
+    t = np.arange(u.size) / 750.0
+    rest = dict(y0=0.0, yd0=0.0, z0=0.0)
+    yb_fit = predict(cfg.model, dict(p, **rest), Record(t, u), **sim)
+    yb_true = predict(cfg.model, dict(TRUE), Record(t, u), **sim)
+    b_model = rms(yb_fit[P:] - yb_true[P:])
+    # the discretisation's own floor: RK4 at 3 kHz against RK4 at 15 kHz, true parameters
+    yb_fine = predict(cfg.model, dict(TRUE), Record(t, u), method="rk4", substeps=20,
+                      sampling="fourier")  # fmt: skip
+    b_floor = rms(yb_true[P:] - yb_fine[P:])
+
+    summary = dict(fit=res.as_dict(), wall_time_s=res.wall_time_s,
+                   heldout_periods_3_5=dict(rmse_fit_vs_true=a_model, rmse_fit_vs_measured=a_meas_fit,
+                                            rmse_true_vs_measured=a_meas_true),
+                   independent_multisine=dict(rmse_fit_vs_true=b_model,
+                                              rmse_rk4_3kHz_vs_15kHz=b_floor),
+                   published=dict(PUBLISHED))  # fmt: skip
+    rel = {n: (p[n] - TRUE[n]) / TRUE[n] for n in ("m", "c", "k", "A", "B", "Gamma")}
+    lines = ["| parameter | true | fitted | ± std error | rel. error |", "|---|---|---|---|---|"]
+    lines += [f"| {n} | {TRUE[n]:g} | {p[n]:.6g} | {res.std_errors[n]:.2g} | {rel[n]:+.1e} |"
+              for n in rel]  # fmt: skip
+    lines += [
+        "",
+        "| free-run RMSE [m] | value |",
+        "|---|---|",
+        f"| fitted vs true model, training input periods 3-5 | {a_model:.2e} |",
+        f"| fitted vs true model, independent multisine | {b_model:.2e} |",
+        f"| RK4 at 3 kHz vs 15 kHz (true model), independent multisine | {b_floor:.2e} |",
+        f"| fitted model vs measured, periods 3-5 | {a_meas_fit:.2e} |",
+        f"| true model vs measured, periods 3-5 (noise floor) | {a_meas_true:.2e} |",
+    ]
+    lines += [f"| published: {name} (multisine test) | {v:.1e} |" for name, v in PUBLISHED]
+    lines += [f"| fit wall time (2 periods, {res.iterations} LM iterations) | "
+              f"{res.wall_time_s:.1f} s |"]  # fmt: skip
+
+    if not args.no_scipy:
+        from scipy.optimize import least_squares
+
+        specs = dict(cfg.model.default_specs(), **cfg.specs)
+        prob = _Problem(cfg.model, specs, [train], opts)
+        resid = jax.jit(prob.residual)
+        z0 = prob.unconstrained(prob.initial_physical())
+        resid(jnp.asarray(z0)).block_until_ready()  # compile outside the timing
+        t0 = time.perf_counter()
+        sol = least_squares(lambda z: np.asarray(resid(jnp.asarray(z))), z0, jac="2-point",
+                            method="trf", x_scale="jac", max_nfev=2000)  # fmt: skip
+        t_sp = time.perf_counter() - t0
+        xs = np.asarray(prob.physical(jnp.asarray(sol.x)))
+        names = prob.free
+        sp = dict(zip(names, xs.tolist(), strict=True))
+        summary["scipy"] = dict(wall_time_s=t_sp, cost=float(sol.cost), nfev=int(sol.nfev),
+                                status=int(sol.status), message=sol.message, params=sp)  # fmt: skip
+        lines += ["", "| optimiser (same model, data, start) | wall time [s] | final cost | "
+                  "evaluations | k fitted |", "|---|---|---|---|---|",
+                  f"| piezojax (LM, exact jacfwd Jacobian) | {res.wall_time_s:.1f} | "
+                  f"{res.cost:.6e} | {res.iterations} Jacobians | {p['k']:.6g} |",
+                  f"| scipy least_squares (trf, 2-point FD) | {t_sp:.1f} | {sol.cost:.6e} | "
+                  f"{sol.nfev} residuals + FD | {sp['k']:.6g} |"]  # fmt: skip
+    table = "\n".join(lines)
+    print(table)
+    write_json(out / "fit_boucwen_benchmark.json", summary)
+    (out / "fit_boucwen_benchmark.md").write_text(table + "\n")
+
+
+if __name__ == "__main__":
+    main()

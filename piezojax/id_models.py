@@ -1,0 +1,201 @@
+r"""The three models that ``piezojax.identify`` fits: ``force``, ``displacement``, ``oscillator``.
+
+Each is a :class:`~piezojax.identify.Model`: a vector field $x' = F_\theta(x, u, u')$, an output
+map, an initial state built from parameters, a parameter spec (defaults: initial guesses and
+bounds), how the input is sampled between samples, and the gauge that makes the parameters
+unique. The engine knows none of this; adding a model is writing one more such instance.
+
+Gauges (SPEC §7). A Bouc-Wen state can be rescaled, $h \to c\,h$, together with $A \to cA$,
+$\Gamma \to \Gamma/c$ and every coefficient that multiplies $h$ divided by $c$, without changing
+the output. Each model below is written in a form where that freedom (and every other one) is
+already removed, and its ``gauge`` string says how:
+
+- ``force`` (SPEC §1, the force model in contact): normalised hysteresis $\tilde h = a_5 h$
+  [mN/s] and the physical relation $a_4/a_5 = c_{ob}/k_{ob} = a_2/a_3$, so that
+
+  $f' = -a_1 f + a_2 u' + a_3 u - (a_2/a_3)\,\tilde h' - \tilde h + \delta$,
+  $\tilde h' = \tilde A u' - B |u'| \tilde h - \tilde\Gamma u' |\tilde h|$,
+
+  with $\tilde A = a_5 A$ [mN/(V·s)], $\tilde\Gamma = \Gamma / a_5$ [s/(mN·V)]. The six model
+  parameters $(a_1, a_2, a_3, \tilde A, B, \tilde\Gamma)$ are the identifiable combinations of
+  the nine physical ones (three gauges); ``force_physical`` maps them back once three physical
+  parameters are fixed (default $\alpha_1 = 1$, $c_{ob} = 1$ and $d_p$).
+- ``displacement`` (free motion, $F = 0$): $\alpha_2 \rho' + \alpha_1 \rho = d_p u - h$ with
+  $\alpha_1 = 1$ fixed (the equation's scale) and unit coefficient of $h$ (so $h$ is in µm);
+  the measured output is $\rho + \rho_{\rm off}$ (sensor offset). With a zero-voltage lead-in
+  $h$ is constant and $\rho \to -h(0)/\alpha_1$, which the offset absorbs: $h(0) = 0$ is the
+  stated assumption (fixed by default).
+- ``oscillator`` (the Noël–Schoukens benchmark): $m y'' + c y' + k y + z = u$,
+  $z' = A y' - B |y'| z - \Gamma y' |z|$; unit coefficient of $z$ ($z$ in N), so
+  $m, c, k, A, B, \Gamma$ are all identifiable (the benchmark's $\beta, \gamma, \delta$ are
+  not, README of the data: $B = \beta\gamma$, $\Gamma = \beta\delta$).
+
+Units follow SPEC (force model mN, V, s; displacement µm, V, s) and SI for the benchmark.
+"""
+
+from __future__ import annotations
+
+import math
+
+from .bouc_wen import bouc_wen_rate
+from .identify import Model, ParamSpec
+
+inf = math.inf
+
+
+def _force_field(p, x, w):
+    f, hn = x
+    u, du = w
+    hn_rate = bouc_wen_rate(hn, du, p["Ahat"], p["B"], p["Gammahat"])
+    f_rate = -p["a1"] * f + p["a2"] * du + p["a3"] * u - (p["a2"] / p["a3"]) * hn_rate
+    return (f_rate - hn + p["delta"], hn_rate)
+
+
+FORCE = Model(
+    name="force",
+    param_names=("a1", "a2", "a3", "Ahat", "B", "Gammahat", "delta", "f0", "h0"),
+    initial_names=("f0", "h0"),
+    state_names=("f", "h_tilde"),
+    vector_field=_force_field,
+    initial_state=lambda p: (p["f0"], p["h0"]),
+    output=lambda p, x: x[0],
+    input_name="voltage",
+    output_name="force",
+    input_unit="V",
+    output_unit="mN",
+    input_sampling="linear",
+    defaults=(
+        ParamSpec("a1", 1.0, 0.0, inf),
+        ParamSpec("a2", 1.0, 0.0, inf),
+        ParamSpec("a3", 0.3, 0.0, inf),
+        ParamSpec("Ahat", 0.1, 0.0, inf),
+        ParamSpec("B", 0.05, -inf, inf),
+        ParamSpec("Gammahat", 0.0, -inf, inf, scale=0.05),
+        ParamSpec("delta", 0.0, -inf, inf, fixed=True, scale=1.0),
+        ParamSpec("f0", 0.0, -inf, inf, scale=1.0),
+        ParamSpec("h0", 0.0, -inf, inf, scale=1.0),
+    ),
+    gauge=(
+        "normalised hysteresis h_tilde = a5*h [mN/s] with a4/a5 = a2/a3 (physical relation "
+        "c_ob/k_ob); fitted Ahat = a5*A, Gammahat = Gamma/a5, h0 = a5*h(0); the nine physical "
+        "parameters have three gauges, fixed by alpha1, c_ob, d_p in force_physical()"
+    ),
+)
+
+
+def force_physical(
+    p: dict[str, float], *, alpha1: float = 1.0, c_ob: float = 1.0, d_p: float = 1.0773
+) -> dict[str, float]:
+    r"""The nine physical parameters of SPEC §1 from a ``force`` fit, with the three gauges fixed
+    by the given $\alpha_1$, $c_{ob}$ and $d_p$ (defaults: Table I's $\alpha_1 = c_{ob} = 1$,
+    set 1's $d_p$; a separate free-motion fit gives $d_p$ on a real actuator).
+
+    $a_4 = a_2/d_p$, $a_5 = a_3/d_p$, $e_2 = c_{ob}/a_4$, $k_{ob} = a_5 e_2$,
+    $p = (a_1 e_2 - \alpha_1)/k_{ob}$, $\alpha_2 = e_2 - p\,c_{ob}$, $A = \tilde A/a_5$,
+    $\Gamma = \tilde\Gamma a_5$, $h(0) = \tilde h(0)/a_5$.
+    """
+    a4 = p["a2"] / d_p
+    a5 = p["a3"] / d_p
+    e2 = c_ob / a4
+    k_ob = a5 * e2
+    pp = (p["a1"] * e2 - alpha1) / k_ob
+    return dict(
+        alpha1=alpha1, alpha2=e2 - pp * c_ob, d_p=d_p, p=pp, c_ob=c_ob, k_ob=k_ob,
+        A=p["Ahat"] / a5, B=p["B"], Gamma=p["Gammahat"] * a5, a4=a4, a5=a5,
+    )  # fmt: skip
+
+
+def force_combinations(c) -> dict[str, float]:
+    """The ``force`` model's parameters from the force coefficients ``c``
+    (:class:`~piezojax.params.ForceCoefficients`): what a fit should recover."""
+    return dict(
+        a1=float(c.a1), a2=float(c.a2), a3=float(c.a3), Ahat=float(c.a5 * c.A), B=float(c.B),
+        Gammahat=float(c.Gamma / c.a5),
+    )  # fmt: skip
+
+
+def _displacement_field(p, x, w):
+    rho, h = x
+    u, du = w
+    h_rate = bouc_wen_rate(h, du, p["A"], p["B"], p["Gamma"])
+    return ((p["d_p"] * u - h - p["alpha1"] * rho) / p["alpha2"], h_rate)
+
+
+DISPLACEMENT = Model(
+    name="displacement",
+    param_names=("alpha1", "alpha2", "d_p", "A", "B", "Gamma", "offset", "rho0", "h0"),
+    initial_names=("rho0", "h0"),
+    state_names=("rho", "h"),
+    vector_field=_displacement_field,
+    initial_state=lambda p: (p["rho0"], p["h0"]),
+    output=lambda p, x: x[0] + p["offset"],
+    input_name="voltage",
+    output_name="displacement",
+    input_unit="V",
+    output_unit="um",
+    input_sampling="linear",
+    defaults=(
+        ParamSpec("alpha1", 1.0, 0.0, inf, fixed=True),
+        ParamSpec("alpha2", 1e-3, 1e-6, 1.0),
+        ParamSpec("d_p", 0.1, 0.0, inf),
+        ParamSpec("A", 0.1, 0.0, inf),
+        ParamSpec("B", 0.01, -inf, inf),
+        ParamSpec("Gamma", 0.0, -inf, inf, scale=0.01),
+        ParamSpec("offset", 0.0, -inf, inf, scale=1.0),
+        ParamSpec("rho0", 0.0, -inf, inf, fixed=True, scale=1.0),
+        ParamSpec("h0", 0.0, -inf, inf, fixed=True, scale=1.0),
+    ),
+    gauge=(
+        "alpha1 = 1 (scale of the actuator equation) and unit coefficient of h (h in um); "
+        "h(0) = 0 after the zero-voltage lead-in, the sensor offset absorbs -h(0)"
+    ),
+)
+
+
+def _oscillator_field(p, x, w):
+    y, yd, z = x
+    u, _ = w
+    z_rate = bouc_wen_rate(z, yd, p["A"], p["B"], p["Gamma"])
+    return (yd, (u - p["c"] * yd - p["k"] * y - z) / p["m"], z_rate)
+
+
+OSCILLATOR = Model(
+    name="oscillator",
+    param_names=("m", "c", "k", "A", "B", "Gamma", "y0", "yd0", "z0"),
+    initial_names=("y0", "yd0", "z0"),
+    state_names=("y", "y_dot", "z"),
+    vector_field=_oscillator_field,
+    initial_state=lambda p: (p["y0"], p["yd0"], p["z0"]),
+    output=lambda p, x: x[0],
+    input_name="force",
+    output_name="displacement",
+    input_unit="N",
+    output_unit="m",
+    input_sampling="fourier",
+    defaults=(
+        ParamSpec("m", 1.0, 0.0, inf),
+        ParamSpec("c", 1.0, 0.0, inf),
+        ParamSpec("k", 1e4, 0.0, inf),
+        ParamSpec("A", 1e4, 0.0, inf),
+        ParamSpec("B", 1e3, -inf, inf),
+        ParamSpec("Gamma", -1e3, -inf, inf),
+        ParamSpec("y0", 0.0, -inf, inf, scale=1e-4),
+        ParamSpec("yd0", 0.0, -inf, inf, scale=1e-2),
+        ParamSpec("z0", 0.0, -inf, inf, scale=1.0),
+    ),
+    gauge="unit coefficient of z in the force balance (z in N): m, c, k, A, B, Gamma all unique",
+)
+
+#: The models by name (what ``[model] name`` in a fit config selects).
+MODELS: dict[str, Model] = {m.name: m for m in (FORCE, DISPLACEMENT, OSCILLATOR)}
+
+
+def get_model(name: str) -> Model:
+    """The model called ``name`` (one of ``MODELS``)."""
+    if name not in MODELS:
+        raise ValueError(f"model must be one of {sorted(MODELS)}, got {name!r}")
+    return MODELS[name]
+
+
+__all__ = ["DISPLACEMENT", "FORCE", "MODELS", "OSCILLATOR", "force_combinations",
+           "force_physical", "get_model"]  # fmt: skip

@@ -1,0 +1,295 @@
+"""Identification engine: reparametrisation, simulation against solve_ivp, exact Jacobians
+against finite differences, parameter recovery, multi-record fits, identifiability warnings."""
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy.integrate import solve_ivp
+
+from piezojax.id_models import DISPLACEMENT, FORCE, OSCILLATOR, force_combinations, force_physical
+from piezojax.identify import (
+    FitError,
+    FitOptions,
+    Model,
+    ParamSpec,
+    Record,
+    fit,
+    predict,
+    simulate_record,
+    stage_inputs,
+)
+from piezojax.integrate import RK4
+from piezojax.params import force_coefficients, parameter_set
+
+FAST = FitOptions(progress=False, warm_start_steps=20, starts=2, max_iterations=60)
+
+
+def multisine(t, amplitude=30.0, seed=1):
+    rng = np.random.default_rng(seed)
+    freqs = np.array([0.13, 0.31, 0.57, 0.93, 1.41, 2.17, 3.3])
+    ph = rng.uniform(0, 2 * np.pi, freqs.size)
+    return amplitude * np.sin(2 * np.pi * freqs[:, None] * t[None] + ph[:, None]).sum(0) / 2
+
+
+def force_truth(number):
+    c = force_coefficients(parameter_set(number))
+    p = force_combinations(c)
+    p.update(delta=0.0, f0=0.5, h0=0.3 * float(c.a5))
+    return p
+
+
+# -- reparametrisation -------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    "spec",
+    [ParamSpec("a", 2.0, 0.0, math.inf), ParamSpec("a", 2.0, -math.inf, 5.0),
+     ParamSpec("a", 2.0, 1.0, 3.0), ParamSpec("a", 2.0), ParamSpec("a", 0.0, scale=0.1)],
+)  # fmt: skip
+def test_unconstrained_round_trip_and_guess_at_zero(spec):
+    x = np.array([spec.value, spec.value * 1.1 + 0.01])
+    z = spec.to_unconstrained(x)
+    np.testing.assert_allclose(np.asarray(spec.from_unconstrained(jnp.asarray(z))), x, rtol=1e-12)
+    if not (math.isfinite(spec.lower) and math.isfinite(spec.upper)):
+        assert abs(spec.to_unconstrained(np.float64(spec.value))) < 1e-15
+
+
+def test_lower_bounded_coordinate_is_relative():
+    # A = 5e4 and c = 10: one unit of z is the same relative change for both (conditioning).
+    for v in (5e4, 10.0):
+        s = ParamSpec("p", v, 0.0, math.inf)
+        assert float(s.from_unconstrained(jnp.asarray(0.1))) == pytest.approx(v * math.exp(0.1))
+
+
+@pytest.mark.parametrize(
+    "kw, needle",
+    [(dict(value=5.0, lower=0.0, upper=1.0), "not strictly inside"),
+     (dict(value=0.0, lower=0.0, upper=1.0), "not strictly inside"),
+     (dict(value=0.5, lower=1.0, upper=0.0), "lower < upper"),
+     (dict(value=0.5, scale=-1.0), "scale")],
+)  # fmt: skip
+def test_bad_spec(kw, needle):
+    with pytest.raises(FitError, match=needle):
+        ParamSpec("A", **kw).check()
+
+
+# -- simulation ------------------------------------------------------------------------------
+
+
+def test_force_model_agrees_with_solve_ivp():
+    """RK4 against an adaptive solver on the same piecewise-linear input. Where h changes sign
+    inside a step the |h| kink lowers RK4's order, so the check is: error below 2e-6 of the
+    output's range at 1 ms, and at least 3x smaller with two substeps (0.5 ms)."""
+    dt = 1e-3
+    t = np.arange(0, 1.0, dt)
+    u = multisine(t)
+    p = force_truth(1)
+    c = (p["a1"], p["a2"], p["a3"], p["Ahat"], p["B"], p["Gammahat"])
+
+    def rhs(s, x):
+        a1, a2, a3, A, B, G = c
+        k = min(int(s / dt), t.size - 2)
+        du = (u[k + 1] - u[k]) / dt
+        uu = u[k] + du * (s - t[k])
+        hr = A * du - B * abs(du) * x[1] - G * du * abs(x[1])
+        return [-a1 * x[0] + a2 * du + a3 * uu - (a2 / a3) * hr - x[1], hr]
+
+    sol = solve_ivp(rhs, (0, t[-1]), [p["f0"], p["h0"]], t_eval=t, rtol=1e-11, atol=1e-11,
+                    max_step=dt, method="DOP853")  # fmt: skip
+    scale = np.abs(sol.y[0]).max()
+    err1 = np.abs(predict(FORCE, p, Record(t, u)) - sol.y[0]).max() / scale
+    err2 = np.abs(predict(FORCE, p, Record(t, u), substeps=2) - sol.y[0]).max() / scale
+    assert err1 < 2e-6 and err2 < err1 / 3, (err1, err2)
+
+
+def test_fourier_sampling_is_exact_for_a_periodic_sine():
+    n, dt = 64, 0.01
+    t = np.arange(n) * dt
+    w = 2 * np.pi * 3 / (n * dt)
+    su, sdu = stage_inputs(np.sin(w * t), dt, "fourier", RK4, 2)
+    ts = t[:-1, None, None] + dt * (np.arange(2)[:, None] + np.asarray(RK4.c)[None]) / 2
+    np.testing.assert_allclose(su, np.sin(w * ts), atol=1e-12)
+    np.testing.assert_allclose(sdu, w * np.cos(w * ts), atol=1e-10)
+
+
+def test_fourier_sampling_refuses_dopri5():
+    from piezojax.integrate import DOPRI5
+
+    with pytest.raises(FitError, match="fourier"):
+        stage_inputs(np.zeros(16), 0.1, "fourier", DOPRI5, 1)
+
+
+# -- exact Jacobians against finite differences ------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    "model, p, u_amp, dt",
+    [(FORCE, force_truth(3), 30.0, 2e-3),
+     (DISPLACEMENT, dict(alpha1=1.0, alpha2=2e-3, d_p=0.15, A=0.1, B=0.02, Gamma=0.005,
+                         offset=0.3, rho0=0.1, h0=0.2), 100.0, 2e-4),
+     (OSCILLATOR, dict(m=2.0, c=10.0, k=5e4, A=5e4, B=800.0, Gamma=-1100.0, y0=1e-5,
+                       yd0=1e-3, z0=0.1), 50.0, 1 / 750)],
+)  # fmt: skip
+def test_output_jacobian_matches_central_differences(model, p, u_amp, dt):
+    """jacfwd through the scan against central differences with relative step 1e-6:
+    truncation O(1e-12) relative, rounding O(1e-16/1e-6) = 1e-10 relative to the output."""
+    t = np.arange(0, 400) * dt
+    u = multisine(t / t[-1] * 2.0, amplitude=u_amp)
+    su, sdu = (jnp.asarray(a) for a in stage_inputs(u, dt, "linear", RK4, 2))
+    names = [n for n in model.param_names if n != "alpha1"]
+
+    def out(x):
+        q = dict(p, **dict(zip(names, x, strict=True)))
+        return simulate_record(model, q, su, sdu, dt, RK4, 2)
+
+    out = jax.jit(out)
+    x0 = jnp.asarray([p[n] for n in names], dtype=float)
+    J = np.asarray(jax.jacfwd(out)(x0))
+    scale = np.abs(np.asarray(out(x0))).max()
+    for i, n in enumerate(names):
+        h = 1e-6 * max(abs(float(x0[i])), 1e-3)
+        e = np.zeros(len(names))
+        e[i] = h
+        fd = (np.asarray(out(x0 + e)) - np.asarray(out(x0 - e))) / (2 * h)
+        err = np.abs(J[:, i] - fd).max() * max(abs(float(x0[i])), 1e-3) / scale
+        assert err < 1e-6, (n, err)
+
+
+def test_reverse_and_forward_gradients_agree():
+    t = np.arange(0, 300) * 2e-3
+    u = multisine(t)
+    su, sdu = (jnp.asarray(a) for a in stage_inputs(u, 2e-3, "linear", RK4, 1))
+    p = force_truth(1)
+
+    def loss(a1):
+        return jnp.sum(simulate_record(FORCE, dict(p, a1=a1), su, sdu, 2e-3, RK4, 1) ** 2)
+
+    g_rev = jax.grad(loss)(1.0)
+    g_fwd = jax.jacfwd(loss)(1.0)
+    assert float(g_rev) == pytest.approx(float(g_fwd), rel=1e-10)
+
+
+# -- recovery ---------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("number", [1, 3])
+def test_noise_free_recovery_of_the_force_model(number):
+    """Same discretisation for data and model: the optimum is exact, so the tolerance is the
+    convergence tolerance (the issue's 1e-4 is the target; this gets ~1e-10)."""
+    t = np.arange(0, 6.0, 2e-3)
+    u = multisine(t, amplitude=60.0)
+    truth = force_truth(number)
+    y = predict(FORCE, truth, Record(t, u))
+    res = fit(FORCE, [Record(t, u, y)], None, FAST)
+    assert res.converged, res.message
+    got = res.scalar_params()
+    for n in ("a1", "a2", "a3", "Ahat", "B", "Gammahat", "f0", "h0"):
+        assert abs(got[n] - truth[n]) <= 1e-6 * abs(truth[n]), (n, got[n], truth[n])
+    assert res.rmse < 1e-8 * np.std(y)
+    assert res.std_errors["delta"] is None and res.params["delta"] == 0.0
+
+
+def test_force_physical_inverts_the_combinations():
+    P = parameter_set(1)
+    phys = force_physical(force_combinations(force_coefficients(P)), d_p=float(P.d_p))
+    for n, v in P.as_dict().items():
+        assert phys[n] == pytest.approx(v, rel=1e-12), n
+
+
+def test_two_records_of_different_lengths_share_parameters_and_own_initial_states():
+    truth = force_truth(1)
+    recs = []
+    for i, (T, h0) in enumerate([(4.0, 0.02), (3.0, -0.05)]):
+        t = np.arange(0, T, 2e-3)
+        u = multisine(t, amplitude=60.0, seed=i + 3)
+        y = predict(FORCE, dict(truth, h0=h0, f0=0.1 * i), Record(t, u))
+        recs.append(Record(t, u, y))
+    res = fit(FORCE, recs, None, FAST)
+    assert res.converged
+    assert res.params["h0"] == pytest.approx([0.02, -0.05], rel=1e-6)
+    assert res.params["a3"] == pytest.approx(truth["a3"], rel=1e-7)
+    assert "h0[1]" in res.free_names
+
+
+def test_noisy_fit_error_bars_cover_the_truth():
+    """1 % white output noise: every identifiable parameter within 3 reported sigma (one seed;
+    the 9-of-10 2-sigma study is experiments/fit_force_recovery.py)."""
+    t = np.arange(0, 6.0, 2e-3)
+    u = multisine(t, amplitude=60.0)
+    truth = force_truth(3)
+    y = predict(FORCE, truth, Record(t, u))
+    y = y + 0.01 * np.std(y) * np.random.default_rng(0).standard_normal(y.size)
+    res = fit(FORCE, [Record(t, u, y)], None, FAST)
+    got = res.scalar_params()
+    for n in ("a1", "a2", "a3", "Ahat", "B", "Gammahat"):
+        assert abs(got[n] - truth[n]) < 3 * res.std_errors[n], n
+    assert res.nrmse == pytest.approx(0.01, rel=0.1)
+
+
+# -- the engine on a model it has never seen; identifiability diagnostics ----------------------
+
+GAUGED = Model(
+    name="gauged", param_names=("a", "b", "x0"), initial_names=("x0",), state_names=("x",),
+    vector_field=lambda p, x, w: (-(p["a"] * p["b"]) * x[0] + w[0],),
+    initial_state=lambda p: (p["x0"],), output=lambda p, x: x[0], input_name="u",
+    output_name="y", input_unit="V", output_unit="V", input_sampling="linear",
+    defaults=(ParamSpec("a", 1.5, 0.0, math.inf), ParamSpec("b", 1.0, 0.0, math.inf),
+              ParamSpec("x0", 0.0, fixed=True)),
+    gauge="none: a and b enter only as a*b",
+)  # fmt: skip
+
+
+def test_a_gauge_left_free_is_reported():
+    t = np.arange(0, 5.0, 1e-2)
+    u = np.sin(3 * t) + np.sin(0.7 * t)
+    y = predict(GAUGED, dict(a=2.0, b=1.0, x0=0.0), Record(t, u))
+    with pytest.warns(UserWarning, match="near-collinear|rank deficient"):
+        res = fit(GAUGED, [Record(t, u, y)], None, FAST)
+    assert res.scalar_params()["a"] * res.scalar_params()["b"] == pytest.approx(2.0, rel=1e-8)
+    assert "a" in res.near_null and "b" in res.near_null
+
+
+def test_fixing_the_gauge_makes_it_unique():
+    t = np.arange(0, 5.0, 1e-2)
+    u = np.sin(3 * t) + np.sin(0.7 * t)
+    y = predict(GAUGED, dict(a=2.0, b=1.0, x0=0.0), Record(t, u))
+    res = fit(GAUGED, [Record(t, u, y)], dict(b=ParamSpec("b", 1.0, fixed=True)), FAST)
+    assert res.scalar_params()["a"] == pytest.approx(2.0, rel=1e-9)
+    assert not res.warnings
+
+
+def test_non_convergence_is_said():
+    t = np.arange(0, 4.0, 2e-3)
+    u = multisine(t, amplitude=60.0)
+    y = predict(FORCE, force_truth(1), Record(t, u))
+    opts = FitOptions(progress=False, warm_start_steps=0, starts=1, max_iterations=1)
+    with pytest.warns(UserWarning, match="did not converge"):
+        res = fit(FORCE, [Record(t, u, y)], None, opts)
+    assert not res.converged
+
+
+def test_multistart_runs_every_start_and_keeps_the_best():
+    t = np.arange(0, 5.0, 1e-2)
+    u = np.sin(3 * t) + np.sin(0.7 * t)
+    y = predict(GAUGED, dict(a=2.0, b=1.0, x0=0.0), Record(t, u))
+    specs = dict(b=ParamSpec("b", 1.0, fixed=True))
+    starts = np.array([[0.5], [1.9], [8.0]])
+    res = fit(GAUGED, [Record(t, u, y)], specs, FAST, starts=starts)
+    assert res.start_costs.shape == (3,)
+    assert res.cost == pytest.approx(res.start_costs.min())
+
+
+def test_bad_fit_inputs():
+    t = np.arange(0, 1.0, 1e-2)
+    rec = Record(t, np.sin(t), np.sin(t))
+    with pytest.raises(FitError, match="unknown parameter 'q'"):
+        fit(FORCE, [rec], dict(q=ParamSpec("q", 1.0)), FAST)
+    with pytest.raises(FitError, match="not strictly inside"):
+        fit(FORCE, [rec], dict(a1=ParamSpec("a1", -1.0, 0.0, math.inf)), FAST)
+    with pytest.raises(FitError, match="no output"):
+        fit(FORCE, [Record(t, np.sin(t))], None, FAST)
+    with pytest.raises(FitError, match="too few samples"):
+        fit(FORCE, [Record(t[:5], t[:5], t[:5])], None, FAST)
