@@ -90,3 +90,23 @@ __all__ += [
     "ParamSpec", "Record", "fit", "force_combinations", "force_physical", "load_fit_config",
     "load_record", "predict",
 ]  # fmt: skip
+
+# Sweeps, scenario families and the worst-case disturbance search (issue 5).
+from .attack import AttackSpec, KnotDisturbance, bisect, gradient_attack, random_search  # noqa: E402
+from .scenarios import (  # noqa: E402
+    CompositeDisturbance,
+    DisturbanceFamily,
+    Draw,
+    PlantUncertainty,
+    ScenarioDistribution,
+    draw_batch,
+    noise_sequence,
+)
+from .sweep import SweepResult, SweepSpec, online_metrics, run_sweep  # noqa: E402
+
+__all__ += [
+    "AttackSpec", "CompositeDisturbance", "DisturbanceFamily", "Draw", "KnotDisturbance",
+    "PlantUncertainty", "ScenarioDistribution", "SweepResult", "SweepSpec", "bisect",
+    "draw_batch", "gradient_attack", "noise_sequence", "online_metrics", "random_search",
+    "run_sweep",
+]  # fmt: skip

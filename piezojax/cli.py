@@ -229,6 +229,9 @@ def run_simulate(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+from . import cli_sweep  # noqa: E402,F401  (registers sweep, attack)
+
+# isort: split
 from . import cli_identify  # noqa: E402,F401  (registers fit, predict)
 
 # --------------------------------------------------------------------------------------------
