@@ -1,5 +1,4 @@
-"""README results 2 and 4: the Bouc-Wen benchmark (Noël & Schoukens), and the same fit with
-``scipy.optimize.least_squares`` (finite-difference Jacobian).
+"""README result 2: the Bouc-Wen benchmark (Noël & Schoukens).
 
 Fit m, c, k, A, B, Gamma (and the initial state) on periods 1-2 of the training multisine
 (configs/fit_boucwen_benchmark.toml, generic start). Because all five periods are identical,
@@ -9,9 +8,8 @@ independent random-phase multisine (5-150 Hz, 50 N RMS, 8192 samples, two period
 the second scored). Also: the measured-data RMSE on periods 3-5 of both the fitted and the
 true model (the noise floor, about 7.4e-6 m).
 
-Then result 4: scipy's least_squares (trf, 2-point finite differences, x_scale="jac") on the
-same residual function (the same compiled JAX simulation, the same unconstrained coordinates and
-start); wall time and final cost of both. Skip it with --no-scipy.
+The same fit with ``scipy.optimize.least_squares`` (result 4, cold and warm timings) is
+experiments/fit_vs_scipy.py.
 
     python experiments/fit_boucwen_benchmark.py --out results/fit_boucwen_benchmark
 """
@@ -19,16 +17,14 @@ start); wall time and final cost of both. Skip it with --no-scipy.
 import argparse
 import dataclasses
 import pathlib
-import time
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 jax.config.update("jax_enable_x64", True)
 
 from piezojax.fit_config import load_fit_config  # noqa: E402
-from piezojax.identify import Record, _Problem, fit, predict  # noqa: E402
+from piezojax.identify import Record, fit, predict  # noqa: E402
 from piezojax.io import prepare_output_dir, write_json  # noqa: E402
 from piezojax.records import load_record  # noqa: E402
 
@@ -54,7 +50,6 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", type=pathlib.Path, required=True)
     ap.add_argument("--force", action="store_true")
-    ap.add_argument("--no-scipy", action="store_true")
     args = ap.parse_args()
     out = prepare_output_dir(args.out, force=args.force)
     cfg = load_fit_config(ROOT / "configs" / "fit_boucwen_benchmark.toml")
@@ -111,29 +106,6 @@ def main():
     lines += [f"| fit wall time (2 periods, {res.iterations} LM iterations) | "
               f"{res.wall_time_s:.1f} s |"]  # fmt: skip
 
-    if not args.no_scipy:
-        from scipy.optimize import least_squares
-
-        specs = dict(cfg.model.default_specs(), **cfg.specs)
-        prob = _Problem(cfg.model, specs, [train], opts)
-        resid = jax.jit(prob.residual)
-        z0 = prob.unconstrained(prob.initial_physical())
-        resid(jnp.asarray(z0)).block_until_ready()  # compile outside the timing
-        t0 = time.perf_counter()
-        sol = least_squares(lambda z: np.asarray(resid(jnp.asarray(z))), z0, jac="2-point",
-                            method="trf", x_scale="jac", max_nfev=2000)  # fmt: skip
-        t_sp = time.perf_counter() - t0
-        xs = np.asarray(prob.physical(jnp.asarray(sol.x)))
-        names = prob.free
-        sp = dict(zip(names, xs.tolist(), strict=True))
-        summary["scipy"] = dict(wall_time_s=t_sp, cost=float(sol.cost), nfev=int(sol.nfev),
-                                status=int(sol.status), message=sol.message, params=sp)  # fmt: skip
-        lines += ["", "| optimiser (same model, data, start) | wall time [s] | final cost | "
-                  "evaluations | k fitted |", "|---|---|---|---|---|",
-                  f"| piezojax (LM, exact jacfwd Jacobian) | {res.wall_time_s:.1f} | "
-                  f"{res.cost:.6e} | {res.iterations} Jacobians | {p['k']:.6g} |",
-                  f"| scipy least_squares (trf, 2-point FD) | {t_sp:.1f} | {sol.cost:.6e} | "
-                  f"{sol.nfev} residuals + FD | {sp['k']:.6g} |"]  # fmt: skip
     table = "\n".join(lines)
     print(table)
     write_json(out / "fit_boucwen_benchmark.json", summary)

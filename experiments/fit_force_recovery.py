@@ -7,6 +7,11 @@ Gaussian output noise (std 0.01 x std(f), SPEC §7), 10 seeds: per parameter, in
 the error is inside the reported 2-sigma bar.
 
     python experiments/fit_force_recovery.py --out results/fit_force_recovery [--seeds 10]
+        [--extra-seeds 50]
+
+With ``--extra-seeds K`` it also fits K seeds in all (the first 10 are the same) and tabulates how
+well calibrated the error bars are: the fraction inside 2σ, and the mean and std over seeds of
+error/σ (0 and 1 for exact linearised bars).
 """
 
 import argparse
@@ -38,12 +43,17 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", type=pathlib.Path, required=True)
     ap.add_argument("--seeds", type=int, default=10)
+    ap.add_argument("--extra-seeds", type=int, default=0,
+                    help="also fit this many seeds (the first --seeds included) for a "
+                    "calibration summary of the error bars")  # fmt: skip
     ap.add_argument("--force", action="store_true")
     args = ap.parse_args()
     out = prepare_output_dir(args.out, force=args.force)
     t = np.arange(0, 10.0, 2e-3)
     u = voltage(t)
     summary = {}
+    many_lines = ["| set | parameter | inside 2σ | mean of error/σ | std of error/σ | "
+                  "std of estimates / mean σ |", "|---|---|---|---|---|---|"]  # fmt: skip
     lines = ["| set | noise | parameter | true | fitted (seed 0) | rel. error | 2σ/true | "
              "inside 2σ |", "|---|---|---|---|---|---|---|---|"]  # fmt: skip
     for number in (1, 3):
@@ -61,24 +71,47 @@ def main():
         for n in NAMES:
             lines.append(f"| {number} | 0 | {n} | {truth[n]:.6g} | {res.scalar_params()[n]:.6g} "
                          f"| {rel[n]:.1e} | – | – |")  # fmt: skip
-        inside = dict.fromkeys(NAMES, 0)
         errs, sigmas, first = {n: [] for n in NAMES}, {n: [] for n in NAMES}, None
-        for seed in range(args.seeds):
+        conv, sig_hat = [], []
+        n_seeds = max(args.seeds, args.extra_seeds)
+        for seed in range(n_seeds):
             noise = np.random.default_rng(100 + seed).standard_normal(y.size)
             r = fit(FORCE, [Record(t, u, y + 0.01 * np.std(y) * noise)], None, OPTS)
             first = first or r
+            conv.append(bool(r.converged))
+            sig_hat.append(r.rmse / (0.01 * np.std(y)))  # sigma estimate / true noise std
             for n in NAMES:
-                e = r.scalar_params()[n] - truth[n]
-                errs[n].append(e)
+                errs[n].append(r.scalar_params()[n] - truth[n])
                 sigmas[n].append(r.std_errors[n])
-                inside[n] += abs(e) <= 2 * r.std_errors[n]
-        summary[f"set{number}_noise_1pct"] = dict(inside_2sigma=inside, errors=errs,
-                                                  std_errors=sigmas, seeds=args.seeds)  # fmt: skip
+        e_arr = {n: np.asarray(errs[n]) for n in NAMES}
+        s_arr = {n: np.asarray(sigmas[n]) for n in NAMES}
+        inside = {n: int(np.sum(np.abs(e_arr[n][: args.seeds]) <= 2 * s_arr[n][: args.seeds]))
+                  for n in NAMES}  # fmt: skip
+        many = {n: dict(inside_2sigma=int(np.sum(np.abs(e_arr[n]) <= 2 * s_arr[n])),
+                        # calibration: std over seeds of error/sigma (1 for exact bars), and
+                        # the empirical std of the estimates over the mean reported sigma
+                        z_std=float(np.std(e_arr[n] / s_arr[n])),
+                        z_mean=float(np.mean(e_arr[n] / s_arr[n])),
+                        spread_over_sigma=float(np.std(e_arr[n]) / np.mean(s_arr[n])))
+                for n in NAMES}  # fmt: skip
+        summary[f"set{number}_noise_1pct"] = dict(
+            inside_2sigma=inside, seeds=args.seeds, errors=errs, std_errors=sigmas,
+            converged=conv, rmse_over_noise_std=sig_hat, many_seeds=dict(seeds=n_seeds, **many),
+        )  # fmt: skip
         for n in NAMES:
             lines.append(f"| {number} | 1 % | {n} | {truth[n]:.6g} | {first.scalar_params()[n]:.6g}"
                          f" | {abs(errs[n][0]) / abs(truth[n]):.1e} | "
                          f"{2 * sigmas[n][0] / abs(truth[n]):.1e} | {inside[n]}/{args.seeds} |")  # fmt: skip
+        if n_seeds > args.seeds:
+            many_lines.append(f"| {number} | all {n_seeds} converged: {all(conv)} | | | |")
+            for n in NAMES:
+                m = many[n]
+                many_lines.append(f"| {number} | {n} | {m['inside_2sigma']}/{n_seeds} | "
+                                  f"{m['z_mean']:+.2f} | {m['z_std']:.2f} | "
+                                  f"{m['spread_over_sigma']:.2f} |")  # fmt: skip
     table = "\n".join(lines)
+    if len(many_lines) > 2:
+        table += "\n\n" + "\n".join(many_lines)
     print(table)
     write_json(out / "fit_force_recovery.json", summary)
     (out / "fit_force_recovery.md").write_text(table + "\n")

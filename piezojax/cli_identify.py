@@ -75,6 +75,8 @@ def run_fit(args: argparse.Namespace) -> int:
     )  # fmt: skip
     summary = res.as_dict()
     summary["correlation"] = dict(names=list(res.free_names), matrix=summary["correlation"])
+    if cfg.model.physical is not None:
+        summary["physical_params"] = cfg.model.physical(res.scalar_params(), u0=float(rec.u[0]))
     summary.update(settings=settings, piezojax_version=__version__, jax_version=jax.__version__)
 
     out = prepare_output_dir(args.out, force=args.force)
@@ -103,6 +105,9 @@ def run_fit(args: argparse.Namespace) -> int:
     for n, v in res.scalar_params().items():
         se = res.std_errors.get(n)
         print(f"  | {n} | {v:.6g} | {'fixed' if se is None else f'{se:.3g}'} |")
+    if "physical_params" in summary:
+        phys = ", ".join(f"{k} = {v:.6g}" for k, v in summary["physical_params"].items())
+        print(f"  physical parameters (no error bars): {phys}")
     print(f"  wrote fit.json, prediction.csv, config.toml and {len(figs)} figure(s) to {out}")
     return EXIT_OK
 

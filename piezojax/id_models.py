@@ -21,10 +21,23 @@ already removed, and its ``gauge`` string says how:
   the nine physical ones (three gauges); ``force_physical`` maps them back once three physical
   parameters are fixed (default $\alpha_1 = 1$, $c_{ob} = 1$ and $d_p$).
 - ``displacement`` (free motion, $F = 0$): $\alpha_2 \rho' + \alpha_1 \rho = d_p u - h$ with
-  $\alpha_1 = 1$ fixed (the equation's scale) and unit coefficient of $h$ (so $h$ is in µm);
-  the measured output is $\rho + \rho_{\rm off}$ (sensor offset). With a zero-voltage lead-in
-  $h$ is constant and $\rho \to -h(0)/\alpha_1$, which the offset absorbs: $h(0) = 0$ is the
-  stated assumption (fixed by default).
+  $\alpha_1 = 1$ fixed (the equation's scale) and unit coefficient of $h$ (so $h$ is in µm),
+  written in the *loop form* $q = A u - h$ (the part of $h$ not proportional to $u$):
+
+  $\alpha_2 \rho' + \alpha_1 \rho = k u + q$,
+  $q' = a |u'| u - B |u'| q + g\,u' \,|u - (B/a)\, q|$,
+
+  with $k = d_p - A$ [µm/V] (the net gain), $a = A B$ and $g = A \Gamma$ [µm/V²] (loop width
+  and loop curvature) and $B$ [1/V] (how fast the loop saturates and forgets its start). This
+  is the classical model exactly ($A = a/B$, $d_p = k + a/B$, $\Gamma = g B/a$,
+  ``displacement_physical``), but it stays regular where the data put it: on the measured
+  actuator $B |u|$ is small over the loop, and in $(d_p, A, B, \Gamma)$ the least-squares
+  valley runs to $A, d_p \to \infty$, $B, \Gamma \to 0$ with $d_p - A$, $AB$, $A\Gamma$ held —
+  a point at infinity there, the finite point $B = 0$ here (the quadratic-hysteresis limit
+  $q' = a|u'|u + g u'|u|$). The measured output is $\rho + \rho_{\rm off}$ (sensor offset). The
+  initial state is $(\rho_0, q_0)$, $q_0 = A u(0) - h(0)$: either $q_0 = 0$ after a
+  zero-voltage lead-in (the offset absorbs $-h(0)$; fixed by default), or both fitted when the
+  record starts mid-loop.
 - ``oscillator`` (the Noël–Schoukens benchmark): $m y'' + c y' + k y + z = u$,
   $z' = A y' - B |y'| z - \Gamma y' |z|$; unit coefficient of $z$ ($z$ in N), so
   $m, c, k, A, B, \Gamma$ are all identifiable (the benchmark's $\beta, \gamma, \delta$ are
@@ -36,6 +49,9 @@ Units follow SPEC (force model mN, V, s; displacement µm, V, s) and SI for the 
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
+
+import jax.numpy as jnp
 
 from .bouc_wen import bouc_wen_rate
 from .identify import Model, ParamSpec
@@ -115,19 +131,41 @@ def force_combinations(c) -> dict[str, float]:
 
 
 def _displacement_field(p, x, w):
-    rho, h = x
+    rho, q = x
     u, du = w
-    h_rate = bouc_wen_rate(h, du, p["A"], p["B"], p["Gamma"])
-    return ((p["d_p"] * u - h - p["alpha1"] * rho) / p["alpha2"], h_rate)
+    ad = jnp.abs(du)
+    q_rate = p["a"] * ad * u - p["B"] * ad * q + p["g"] * du * jnp.abs(u - (p["B"] / p["a"]) * q)
+    return ((p["k"] * u + q - p["alpha1"] * rho) / p["alpha2"], q_rate)
+
+
+def displacement_physical(p: Mapping[str, float], u0: float = 0.0) -> dict[str, float]:
+    r"""The classical parameters of a ``displacement`` fit: $A = a/B$, $d_p = k + A$,
+    $\Gamma = g/A$, $h(0) = A u_0 - q_0$ with $u_0$ the record's first input sample. At $B = 0$
+    (the quadratic-hysteresis limit) $A$ and $d_p$ are infinite."""
+    B = float(p["B"])
+    A = float(p["a"]) / B if B != 0 else math.copysign(math.inf, float(p["a"]))
+    q0 = p["q0"][0] if isinstance(p["q0"], (list, tuple)) else p["q0"]
+    return dict(alpha1=float(p["alpha1"]), alpha2=float(p["alpha2"]), d_p=float(p["k"]) + A,
+                A=A, B=B, Gamma=float(p["g"]) / A if math.isfinite(A) else 0.0,
+                h0=A * u0 - float(q0) if u0 else -float(q0))  # fmt: skip
+
+
+def displacement_from_physical(
+    *, alpha1=1.0, alpha2, d_p, A, B, Gamma, offset=0.0, rho0=0.0, h0=0.0
+) -> dict[str, float]:
+    """The ``displacement`` model's parameters from classical ones (inverse of
+    ``displacement_physical``; the record is assumed to start at u = 0)."""
+    return dict(alpha1=alpha1, alpha2=alpha2, k=d_p - A, a=A * B, g=A * Gamma, B=B,
+                offset=offset, rho0=rho0, q0=-h0)  # fmt: skip
 
 
 DISPLACEMENT = Model(
     name="displacement",
-    param_names=("alpha1", "alpha2", "d_p", "A", "B", "Gamma", "offset", "rho0", "h0"),
-    initial_names=("rho0", "h0"),
-    state_names=("rho", "h"),
+    param_names=("alpha1", "alpha2", "k", "a", "g", "B", "offset", "rho0", "q0"),
+    initial_names=("rho0", "q0"),
+    state_names=("rho", "q"),
     vector_field=_displacement_field,
-    initial_state=lambda p: (p["rho0"], p["h0"]),
+    initial_state=lambda p: (p["rho0"], p["q0"]),
     output=lambda p, x: x[0] + p["offset"],
     input_name="voltage",
     output_name="displacement",
@@ -137,18 +175,21 @@ DISPLACEMENT = Model(
     defaults=(
         ParamSpec("alpha1", 1.0, 0.0, inf, fixed=True),
         ParamSpec("alpha2", 1e-3, 1e-6, 1.0),
-        ParamSpec("d_p", 0.1, 0.0, inf),
-        ParamSpec("A", 0.1, 0.0, inf),
-        ParamSpec("B", 0.01, -inf, inf),
-        ParamSpec("Gamma", 0.0, -inf, inf, scale=0.01),
+        ParamSpec("k", 0.1, -inf, inf, scale=0.1),
+        ParamSpec("a", 1e-4, 0.0, inf),
+        ParamSpec("g", 0.0, -inf, inf, scale=1e-4),
+        ParamSpec("B", 1e-3, -inf, inf, scale=1e-3),
         ParamSpec("offset", 0.0, -inf, inf, scale=1.0),
         ParamSpec("rho0", 0.0, -inf, inf, fixed=True, scale=1.0),
-        ParamSpec("h0", 0.0, -inf, inf, fixed=True, scale=1.0),
+        ParamSpec("q0", 0.0, -inf, inf, fixed=True, scale=1.0),
     ),
     gauge=(
-        "alpha1 = 1 (scale of the actuator equation) and unit coefficient of h (h in um); "
-        "h(0) = 0 after the zero-voltage lead-in, the sensor offset absorbs -h(0)"
+        "alpha1 = 1 (scale of the actuator equation) and unit coefficient of h (h in um), in "
+        "the loop form q = A u - h: k = d_p - A, a = A B, g = A Gamma, B (regular at the "
+        "quadratic-hysteresis limit B -> 0 where A, d_p -> inf); physical_params has d_p, A, "
+        "B, Gamma. q0 = -h(0) at u(0) = 0: 0 after a zero-voltage lead-in, or fitted"
     ),
+    physical=displacement_physical,
 )
 
 
@@ -197,5 +238,5 @@ def get_model(name: str) -> Model:
     return MODELS[name]
 
 
-__all__ = ["DISPLACEMENT", "FORCE", "MODELS", "OSCILLATOR", "force_combinations",
-           "force_physical", "get_model"]  # fmt: skip
+__all__ = ["DISPLACEMENT", "FORCE", "MODELS", "OSCILLATOR", "displacement_from_physical",
+           "displacement_physical", "force_combinations", "force_physical", "get_model"]  # fmt: skip

@@ -136,7 +136,8 @@ class Model:
     ``initial_state(p) -> x``; ``output(p, x) -> y``. ``param_names`` lists every parameter
     (``initial_names`` among them: one value per record); ``defaults`` is the spec used where a
     configuration says nothing; ``input_sampling`` one of ``INPUT_SAMPLINGS``; ``gauge`` says
-    which normalisation makes the parameters unique.
+    which normalisation makes the parameters unique; ``physical`` (optional) maps the fitted
+    parameters to physical ones for reports (no error bars).
     """
 
     name: str
@@ -153,6 +154,8 @@ class Model:
     input_sampling: str
     defaults: tuple[ParamSpec, ...]
     gauge: str
+    #: optional map from the fitted (scalar) parameters to the physical ones, for reports
+    physical: Callable[[dict], dict] | None = None
 
     def default_specs(self) -> dict[str, ParamSpec]:
         return {s.name: s for s in self.defaults}
@@ -413,7 +416,7 @@ class FitResult:
     rmse: float
     nrmse: float
     cost: float
-    iterations: int
+    iterations: int  # LM iterations of the best start (until it stopped)
     warm_start_steps: int
     converged: bool
     message: str
@@ -555,7 +558,7 @@ def fit(
 
     # -- Levenberg–Marquardt ------------------------------------------------------------------
 
-    def lm_step(z, cost, lam, status):
+    def lm_step(z, cost, lam, status, its):
         J, r = res_and_jac(z)
         g = J.T @ r
         H = J.T @ J
@@ -581,15 +584,16 @@ def fit(
         cost = jnp.where(running & accept, c_new, cost)
         lam = jnp.where(accept, jnp.maximum(lam / 3.0, 1e-12), lam * 4.0)
         status = jnp.where(running, new_status, status)
-        return z, cost, lam, status
+        return z, cost, lam, status, its + running
 
     lm = jax.jit(jax.vmap(lm_step))
     costs = jnp.where(jnp.isfinite(costs), costs, jnp.inf)
     lam = jnp.full((K,), 1e-3)
     status = jnp.zeros((K,), dtype=int)
+    its = jnp.zeros((K,), dtype=int)  # LM iterations of each start until it stopped
     iterations = 0
     for _ in range(opts.max_iterations):
-        Z, costs, lam, status = lm(Z, costs, lam, status)
+        Z, costs, lam, status, its = lm(Z, costs, lam, status, its)
         iterations += 1
         bar.update(1)
         bar.set_postfix_str(f"LM, best cost {float(jnp.min(costs)):.3e}")
@@ -601,6 +605,7 @@ def fit(
     costs_np = np.asarray(costs)
     best = int(np.nanargmin(np.where(np.isfinite(costs_np), costs_np, np.inf)))
     code = int(status[best])
+    iterations = int(its[best])
     z_best = Z[best]
     x_best = np.asarray(prob.physical(z_best))
     stats = _statistics(prob, x_best, opts)

@@ -9,7 +9,16 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
-from piezojax.id_models import DISPLACEMENT, FORCE, OSCILLATOR, force_combinations, force_physical
+from piezojax.bouc_wen import bouc_wen_rate
+from piezojax.id_models import (
+    DISPLACEMENT,
+    FORCE,
+    OSCILLATOR,
+    displacement_from_physical,
+    displacement_physical,
+    force_combinations,
+    force_physical,
+)
 from piezojax.identify import (
     FitError,
     FitOptions,
@@ -128,8 +137,8 @@ def test_fourier_sampling_refuses_dopri5():
 @pytest.mark.parametrize(
     "model, p, u_amp, dt",
     [(FORCE, force_truth(3), 30.0, 2e-3),
-     (DISPLACEMENT, dict(alpha1=1.0, alpha2=2e-3, d_p=0.15, A=0.1, B=0.02, Gamma=0.005,
-                         offset=0.3, rho0=0.1, h0=0.2), 100.0, 2e-4),
+     (DISPLACEMENT, dict(alpha1=1.0, alpha2=2e-3, k=0.05, a=2e-3, g=5e-4, B=0.02, offset=0.3,
+                         rho0=0.1, q0=-0.2), 100.0, 2e-4),
      (OSCILLATOR, dict(m=2.0, c=10.0, k=5e4, A=5e4, B=800.0, Gamma=-1100.0, y0=1e-5,
                        yd0=1e-3, z0=0.1), 50.0, 1 / 750)],
 )  # fmt: skip
@@ -293,3 +302,73 @@ def test_bad_fit_inputs():
         fit(FORCE, [Record(t, np.sin(t))], None, FAST)
     with pytest.raises(FitError, match="too few samples"):
         fit(FORCE, [Record(t[:5], t[:5], t[:5])], None, FAST)
+
+
+# -- the displacement model's loop form ---------------------------------------------------------
+
+
+def _classical_displacement():
+    """The displacement model in the classical coordinates (d_p, A, B, Gamma, h): the
+    reference the loop form must reproduce."""
+
+    def field(p, x, w):
+        rho, h = x
+        u, du = w
+        h_rate = bouc_wen_rate(h, du, p["A"], p["B"], p["Gamma"])
+        return ((p["d_p"] * u - h - p["alpha1"] * rho) / p["alpha2"], h_rate)
+
+    return Model(name="classical", param_names=("alpha1", "alpha2", "d_p", "A", "B", "Gamma",
+                 "offset", "rho0", "h0"), initial_names=("rho0", "h0"), state_names=("rho", "h"),
+                 vector_field=field, initial_state=lambda p: (p["rho0"], p["h0"]),
+                 output=lambda p, x: x[0] + p["offset"], input_name="voltage",
+                 output_name="displacement", input_unit="V", output_unit="um",
+                 input_sampling="linear", defaults=(), gauge="")  # fmt: skip
+
+
+CLASSICAL = dict(alpha1=1.0, alpha2=2e-3, d_p=0.27, A=0.14, B=1e-3, Gamma=6e-5, offset=-0.1,
+                 rho0=0.0, h0=0.0)  # fmt: skip
+
+
+def test_loop_form_is_the_classical_model():
+    """Same output (to rounding) as h' = A u' - B|u'|h - Gamma u'|h| in (d_p, A, B, Gamma), with
+    h(0) != 0; displacement_physical inverts displacement_from_physical."""
+    t = np.arange(0, 3.0, 5e-4)
+    u = 150.0 * np.sin(2 * np.pi * t) + 20.0 * np.sin(2 * np.pi * 3.1 * t)
+    phys = dict(CLASSICAL, h0=0.7, Gamma=-4e-4)
+    loop = displacement_from_physical(**phys)
+    y_ref = predict(_classical_displacement(), phys, Record(t, u))
+    y = predict(DISPLACEMENT, loop, Record(t, u))
+    assert np.max(np.abs(y - y_ref)) < 1e-9 * np.max(np.abs(y_ref))
+    back = displacement_physical(dict(loop, q0=[loop["q0"]]))
+    for n in ("alpha2", "d_p", "A", "B", "Gamma", "h0"):
+        assert back[n] == pytest.approx(phys[n], rel=1e-12), n
+
+
+def test_loop_form_is_regular_at_the_quadratic_limit():
+    """At B = 0 the loop form is q' = a|u'|u + g u'|u| (A, d_p infinite in the classical
+    coordinates), and its output is continuous in B there."""
+    t = np.arange(0, 2.0, 5e-4)
+    u = 150.0 * np.sin(2 * np.pi * t)
+    p = dict(alpha1=1.0, alpha2=2e-3, k=0.13, a=1.5e-4, g=1e-5, B=0.0, offset=0.0, rho0=0.0,
+             q0=0.0)  # fmt: skip
+    y0 = predict(DISPLACEMENT, p, Record(t, u))
+    y1 = predict(DISPLACEMENT, dict(p, B=1e-9), Record(t, u))
+    assert np.all(np.isfinite(y0)) and np.max(np.abs(y1 - y0)) < 1e-5
+    assert math.isinf(displacement_physical(dict(p, q0=[0.0]))["A"])
+
+
+def test_displacement_recovery_near_the_quadratic_limit():
+    """Synthetic data with B |u| << 1 (where the classical coordinates slide along a valley):
+    the loop form converges and recovers k, a, g, B, alpha2 (noise-free, RK4, the fit's own
+    discretisation)."""
+    t = np.arange(0, 3.0, 1e-3)
+    u = 150.0 * np.sin(2 * np.pi * t) * np.minimum(t / 0.5, 1.0) + 10.0 * np.sin(2 * np.pi * 4 * t)
+    truth = displacement_from_physical(**dict(CLASSICAL, A=2.6, d_p=2.73, B=6e-5, Gamma=-4e-7))
+    y = predict(DISPLACEMENT, truth, Record(t, u))
+    res = fit(DISPLACEMENT, [Record(t, u, y)], None,
+              FitOptions(progress=False, warm_start_steps=20, starts=1, max_iterations=80))  # fmt: skip
+    assert res.converged, res.message
+    p = res.scalar_params()
+    for n in ("alpha2", "k", "a", "B", "offset"):
+        assert p[n] == pytest.approx(truth[n], rel=1e-5, abs=1e-9), n
+    assert p["g"] == pytest.approx(truth["g"], rel=1e-4)

@@ -211,3 +211,30 @@ def test_benchmark_config_fits(tmp_path, shared_data):
     s = json.loads((tmp_path / "bw" / "fit.json").read_text())
     assert s["converged"] and s["rmse"] < 8e-6
     assert s["params"]["k"] == pytest.approx(5e4, rel=0.01)
+
+
+@pytest.mark.slow
+def test_piezo_config_fits_and_predicts_the_held_out_second(tmp_path, shared_data):
+    """The measured actuator: the ready config converges (loop form, fitted initial state) and
+    the free run predicts 7 <= t < 8 s to NRMSE < 0.6 % (noise floor 0.36 %; measured 0.43 %);
+    fit.json carries the classical parameters."""
+    rc, stdout, err = run("fit", ROOT / "configs" / "fit_piezo.toml", "--out", tmp_path / "pz")
+    assert rc == 0, err
+    s = json.loads((tmp_path / "pz" / "fit.json").read_text())
+    assert s["converged"], s["message"]
+    assert s["nrmse"] < 0.006
+    phys = s["physical_params"]
+    assert phys["d_p"] == pytest.approx(s["params"]["k"] + phys["A"], rel=1e-12)
+    data = shared_data / "piezo_displacement" / "piezo_150V_1Hz_train.csv"
+    rec = load_record(data, time="time_s", input="voltage_V", output="displacement_um",
+                      units=dict(time="s", input="V", output="um"),
+                      model_units=dict(time="s", input="V", output="um"), t_start=3.5)  # fmt: skip
+    src = tmp_path / "tail.csv"
+    write(src, ["time_s", "voltage_V", "displacement_um"], zip(rec.t, rec.u, rec.y, strict=True))
+    rc, stdout, err = run("predict", tmp_path / "pz" / "fit.json", "--data", src, "--out",
+                          tmp_path / "pred.csv")  # fmt: skip
+    assert rc == 0, err
+    pred = np.genfromtxt(tmp_path / "pred.csv", delimiter=",", names=True)
+    test = rec.t >= 7.0
+    e = pred["displacement_um"][test] - rec.y[test]
+    assert np.sqrt(np.mean(e**2)) / np.std(rec.y[test]) < 0.006
