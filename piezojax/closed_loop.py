@@ -258,7 +258,7 @@ def _signals(z, v, h_dot, h_hat_dot, w, aux):
     )  # fmt: skip
 
 
-def _materialize(pred: Array, x):
+def _materialize(pred: Array, x, linear_barrier: bool = True):
     """``x`` unchanged, behind a ``lax.cond`` that XLA cannot fuse through (performance only).
 
     XLA:CPU fuses a whole Dormand-Prince step into elementwise loops that recompute every shared
@@ -266,8 +266,30 @@ def _materialize(pred: Array, x):
     component, and each stage once per later stage. Passing the law's output and each stage's
     derivative through a conditional on an always-true, run-time ``pred`` (the step counter, not
     batched under ``vmap``) makes them materialize once; the values are untouched.
+
+    With ``linear_barrier=False`` the tangent bypasses the conditional (a custom JVP): the
+    linearised program then has no per-step conditionals, which is cheaper when the forward pass
+    is recomputed under ``jax.checkpoint`` (grad/forward ≈ 3.6 instead of 5.5 at batch 1) but
+    much dearer without it (XLA fuses the tangent program into one loop that recomputes).
     """
+    if linear_barrier:
+        return _cond_identity(x, pred)
+    return _identity_plain_tangent(x, pred)
+
+
+def _cond_identity(x, pred):
     return jax.lax.cond(pred, lambda a: a, lambda a: jax.tree.map(jnp.zeros_like, a), x)
+
+
+@jax.custom_jvp
+def _identity_plain_tangent(x, pred):
+    return _cond_identity(x, pred)
+
+
+@_identity_plain_tangent.defjvp
+def _identity_plain_tangent_jvp(primals, tangents):
+    (x, pred), (dx, _) = primals, tangents
+    return _cond_identity(x, pred), dx
 
 
 def _paper_step(m: LoopModel, carry: LoopCarry, w: dict, noise, settings: SimSettings):
@@ -277,6 +299,7 @@ def _paper_step(m: LoopModel, carry: LoopCarry, w: dict, noise, settings: SimSet
     lim = settings.clip
     K = m.K
     pred = carry.n >= 0
+    barrier = not settings.checkpoint  # see _materialize
     # The published wiring feeds the controller's "u" input from m_h (SPEC §3).
     u_in = (lambda u: u) if settings.wiring == "voltage" else (lambda u: m_h)
 
@@ -294,14 +317,14 @@ def _paper_step(m: LoopModel, carry: LoopCarry, w: dict, noise, settings: SimSet
         v, aux = control_law(
             m.gains, m.model, e=e, f=fb, u=u_in(u), f_ref_rate=wi["f_ref_rate"], int_e=ie, **est
         )
-        v = _materialize(pred, v)
+        v = _materialize(pred, v, barrier)
         h_dot = hysteresis_rate(m.plant, h, v)
         f_dot = force_rate(m.plant, f, u, v, m_h, h, wi["delta"])
         eps = fh - y
         hh_dot = nonsmooth.clip(hysteresis_rate(m.model, hh, v) - K[1] * eps, lim)
         fh_dot = nonsmooth.clip(force_rate(m.model, fh, u, v, m_hh, hh, dh) - K[0] * eps, lim)
         dh_dot = -K[2] * eps
-        dz = _materialize(pred, (f_dot, h_dot, v, fh_dot, hh_dot, dh_dot, y - wi["f_ref"]))
+        dz = _materialize(pred, (f_dot, h_dot, v, fh_dot, hh_dot, dh_dot, y - wi["f_ref"]), barrier)
         return dz, _signals(z, v, h_dot, hh_dot, wi, aux)
 
     w0 = jax.tree.map(lambda a: a[0], w)
