@@ -26,7 +26,6 @@ jax.config.update("jax_enable_x64", True)
 from piezojax.fit_config import load_fit_config  # noqa: E402
 from piezojax.identify import Record, fit, predict  # noqa: E402
 from piezojax.io import prepare_output_dir, write_json  # noqa: E402
-from piezojax.records import load_record  # noqa: E402
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 TRUE = dict(m=2.0, c=10.0, k=5e4, A=5e4, B=800.0, Gamma=-1100.0, y0=0.0, yd0=0.0, z0=0.0)
@@ -54,8 +53,7 @@ def main():
     out = prepare_output_dir(args.out, force=args.force)
     cfg = load_fit_config(ROOT / "configs" / "fit_boucwen_benchmark.toml")
     d = cfg.data
-    full = load_record(d.file, time=d.time, input=d.input, output=d.output, units=d.units,
-                       model_units=dict(time="s", input="N", output="m"))  # fmt: skip
+    full = cfg.record(window=False)
     train = full.window(d.t_start, d.t_end)
     opts = dataclasses.replace(cfg.options, progress=False)
     sim = dict(method=opts.method, substeps=opts.substeps, sampling=opts.sampling)

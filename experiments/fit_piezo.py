@@ -34,7 +34,6 @@ from piezojax.fit_plots import plot_fit  # noqa: E402
 from piezojax.id_models import displacement_physical  # noqa: E402
 from piezojax.identify import ParamSpec, fit, predict  # noqa: E402
 from piezojax.io import prepare_output_dir, write_json  # noqa: E402
-from piezojax.records import load_record  # noqa: E402
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 T_TEST = 7.0
@@ -94,8 +93,7 @@ def main():
     out = prepare_output_dir(args.out, force=args.force)
     cfg = load_fit_config(ROOT / "configs" / "fit_piezo.toml")
     d = cfg.data
-    rec = load_record(d.file, time=d.time, input=d.input, output=d.output, units=d.units,
-                      model_units=dict(time="s", input="V", output="um"))  # fmt: skip
+    rec = cfg.record(window=False)
     fixed0 = dict(rho0=ParamSpec("rho0", 0.0, fixed=True), q0=ParamSpec("q0", 0.0, fixed=True))
     variants = {
         "main": (d.t_start, dict(cfg.specs), cfg.options.warmup),

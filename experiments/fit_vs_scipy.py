@@ -43,7 +43,6 @@ from piezojax.id_models import FORCE, force_combinations  # noqa: E402
 from piezojax.identify import FitOptions, Record, _Problem, _statistics, fit, predict  # noqa: E402
 from piezojax.io import prepare_output_dir, write_json  # noqa: E402
 from piezojax.params import force_coefficients, parameter_set  # noqa: E402
-from piezojax.records import load_record  # noqa: E402
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 BW_TRUE = dict(m=2.0, c=10.0, k=5e4, A=5e4, B=800.0, Gamma=-1100.0)
@@ -52,8 +51,7 @@ BW_TRUE = dict(m=2.0, c=10.0, k=5e4, A=5e4, B=800.0, Gamma=-1100.0)
 def benchmark_problem():
     cfg = load_fit_config(ROOT / "configs" / "fit_boucwen_benchmark.toml")
     d = cfg.data
-    full = load_record(d.file, time=d.time, input=d.input, output=d.output, units=d.units,
-                       model_units=dict(time="s", input="N", output="m"))  # fmt: skip
+    full = cfg.record(window=False)
     opts = dataclasses.replace(cfg.options, progress=False, starts=1, warm_start_steps=0)
     return cfg.model, [full.window(d.t_start, d.t_end)], dict(cfg.specs), opts, BW_TRUE
 

@@ -53,13 +53,10 @@ def run_fit(args: argparse.Namespace) -> int:
     _enable_x64(peek_fit_dtype(args.config))
     cfg = load_fit_config(args.config)
     source = pathlib.Path(args.config).read_bytes()
-    path = args.data or cfg.data.file
-    if path is None:
-        raise ConfigError("no data to fit: pass --data FILE.csv or set 'data.file' in the config")
     d = cfg.data
+    path = args.data or d.file
+    rec = cfg.record(path)
     model_units = dict(time="s", input=cfg.model.input_unit, output=cfg.model.output_unit)
-    rec = load_record(path, time=d.time, input=d.input, output=d.output, units=d.units,
-                      model_units=model_units, t_start=d.t_start, t_end=d.t_end)  # fmt: skip
     check_output_dir(args.out, args.force)
 
     res = fit(cfg.model, [rec], cfg.specs, cfg.options)

@@ -75,6 +75,23 @@ class FitConfig:
     dtype: str
     raw: dict
 
+    def record(self, path=None, *, window: bool = True):
+        """Load the configured record (or ``path``, as ``--data`` does) in the model's units,
+        validated by ``records.load_record``; ``window=False`` keeps the whole file instead of
+        ``data.t_start <= t < data.t_end``."""
+        from .records import load_record
+
+        d = self.data
+        path = d.file if path is None else path
+        if path is None:
+            raise ConfigError(
+                "no data to fit: pass --data FILE.csv or set 'data.file' in the config"
+            )
+        units = dict(time="s", input=self.model.input_unit, output=self.model.output_unit)
+        span = dict(t_start=d.t_start, t_end=d.t_end) if window else {}
+        return load_record(path, time=d.time, input=d.input, output=d.output, units=d.units,
+                           model_units=units, **span)  # fmt: skip
+
 
 def _check_keys(section: str, table: Any, allowed) -> dict:
     if not isinstance(table, dict):

@@ -263,16 +263,6 @@ def test_version_and_help():
 # The plumbing: float64 at the entry point, the subcommand registry, error mapping
 
 
-@pytest.fixture
-def x64_disabled():
-    previous = jax.config.jax_enable_x64
-    jax.config.update("jax_enable_x64", False)
-    try:
-        yield
-    finally:
-        jax.config.update("jax_enable_x64", previous)
-
-
 def test_load_enables_x64_for_a_float64_config(tmp_path, x64_disabled):
     cfg32 = paper_variant(tmp_path, "f32.toml", ('dtype = "float64"', 'dtype = "float32"'))
     assert cli.load(cfg32).params.plant.A.dtype == np.float32

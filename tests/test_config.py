@@ -389,16 +389,6 @@ def test_float32_config(raw):
     assert cfg.params.plant.A.dtype == np.float32 and cfg.scenario.f0.dtype == np.float32
 
 
-@pytest.fixture
-def x64_disabled():
-    previous = jax.config.jax_enable_x64
-    jax.config.update("jax_enable_x64", False)
-    try:
-        yield
-    finally:
-        jax.config.update("jax_enable_x64", previous)
-
-
 def test_float64_config_while_x64_disabled(raw, x64_disabled):
     assert not jax.config.jax_enable_x64
     refused(raw, "simulation.dtype", "jax_enable_x64")
