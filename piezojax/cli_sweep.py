@@ -94,7 +94,14 @@ def run_sweep_command(args: argparse.Namespace) -> int:
     and PNG figures (probability map, histograms, worst trajectories)."""
     from . import sweep_plots
     from .closed_loop import simulate
-    from .sweep import parse_sweep_config, probability_map, reproduce, run_sweep, summarize
+    from .sweep import (
+        parse_sweep_config,
+        probability_map,
+        reproduce,
+        run_sweep,
+        summarize,
+        with_max_delay,
+    )
 
     raw, source = _read_raw(args.config)
     config, spec = parse_sweep_config(raw)
@@ -129,8 +136,9 @@ def run_sweep_command(args: argparse.Namespace) -> int:
     trajs = []
     for i in worst:
         d, noise = reproduce(spec, config.params, config.scenario, s, int(i))
-        tr = simulate(d.params, d.scenario, s.replace(save=("t", "e", "delta")), noise,
-                      check=False)  # fmt: skip
+        tr = simulate(d.params, d.scenario,
+                      with_max_delay(s, spec).replace(save=("t", "e", "delta")), noise,
+                      check=False, delay=int(d.delay))  # fmt: skip
         trajs.append((f"#{int(i)}: max|e| = {result.columns['max_abs_e'][i]:.3g}",
                       {k: np.asarray(v) for k, v in tr.signals.items()}))  # fmt: skip
     sweep_plots.plot_worst_trajectories(trajs, l, out / "worst.png")

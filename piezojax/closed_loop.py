@@ -69,6 +69,9 @@ class SimSettings:
     (``None`` = all of ``SIGNAL_NAMES``), ``wiring`` (paper mode only) "published" feeds the
     controller's "u" input from the delayed, clipped plant h' as the published model does
     (SPEC §3), "voltage" from the voltage u as the equations say (the sampled mode always does).
+    ``max_delay`` (integer >= 0) the longest sensor delay, in sample periods ``period``, that a
+    step can be asked for (input ``"delay"``): the length of the carry's buffer of past measured
+    forces (0: no buffer, today's loop exactly).
     """
 
     t_end: float = 10.0
@@ -81,8 +84,13 @@ class SimSettings:
     hoist: bool = True
     save: tuple[str, ...] | None = None
     wiring: str = "published"
+    max_delay: int = 0
 
     def __post_init__(self):
+        d = self.max_delay
+        if isinstance(d, bool) or not isinstance(d, (int, np.integer)) or d < 0:
+            raise ValueError(f"simulation.max_delay must be an integer >= 0, got {d!r}")
+        object.__setattr__(self, "max_delay", int(d))
         if self.mode not in MODES:
             raise ValueError(f"simulation.mode must be one of {MODES}, got {self.mode!r}")
         tableau(self.method)
@@ -184,12 +192,15 @@ class LoopModel:
 class LoopCarry:
     """The scan carry: state ``z`` (``STATE_NAMES``), the loop's memory ``mem`` (paper: $m_h$,
     $m_{\\hat h}$; sampled: $v_{k-1}$, 0), the step counter ``n`` and ``nonfinite_step`` (first
-    step whose result was not finite, -1 if none; the state is frozen from then on)."""
+    step whose result was not finite, -1 if none; the state is frozen from then on). ``ybuf``
+    [mN]: the true forces at the last ``max_delay`` sample times, newest first (``ybuf[k]`` =
+    $f(t_n - (k+1)T)$ at step n; $f_0$ before t = 0); shape ``(max_delay,)``, empty when 0."""
 
     z: Array
     mem: Array
     n: Array
     nonfinite_step: Array
+    ybuf: Array
 
 
 @pytree_dataclass
@@ -222,6 +233,7 @@ def init(params: LoopParams, scenario: Scenario, settings: SimSettings) -> LoopC
     return LoopCarry(
         z=z, mem=jnp.zeros(2, dtype), n=jnp.zeros((), jnp.int32),
         nonfinite_step=jnp.full((), -1, jnp.int32),
+        ybuf=jnp.full((settings.max_delay,), s.f0, dtype),
     )  # fmt: skip
 
 
@@ -292,7 +304,25 @@ def _identity_plain_tangent_jvp(primals, tangents):
     return _cond_identity(x, pred), dx
 
 
-def _paper_step(m: LoopModel, carry: LoopCarry, w: dict, noise, settings: SimSettings):
+def _measurement(carry: LoopCarry, delay, settings: SimSettings):
+    """``(f(t_n - dT) [mN], d == 0)`` for the step's delay d (the held sample and whether the
+    sensor sees the current force instead), or ``None`` when ``max_delay = 0`` (no buffer)."""
+    if settings.max_delay == 0 or delay is None:
+        return None
+    d = jnp.clip(jnp.asarray(delay, jnp.int32), 0, settings.max_delay)
+    return carry.ybuf[jnp.maximum(d - 1, 0)], d == 0
+
+
+def _sense(f, held, noise):
+    """y = f + noise, or the delayed sample + noise when ``held`` = (sample, is_zero_delay)."""
+    if held is None:
+        return f + noise
+    y_old, now = held
+    return jnp.where(now, f, y_old) + noise
+
+
+def _paper_step(m: LoopModel, carry: LoopCarry, w: dict, noise, settings: SimSettings,
+                held=None):  # fmt: skip
     full_state = m.gains.kind == "blf_full_state"
     estimate_fb = m.gains.feedback == "estimate"
     m_h, m_hh = carry.mem[0], carry.mem[1]
@@ -307,7 +337,7 @@ def _paper_step(m: LoopModel, carry: LoopCarry, w: dict, noise, settings: SimSet
     # batch vectors), not a stacked (7,) array; see _materialize for why v and dz are barriered.
     def field(z, wi):
         f, h, u, fh, hh, dh, ie = z
-        y = f + noise
+        y = _sense(f, held, noise)
         fb = fh if estimate_fb else y
         e = fb - wi["f_ref"]
         if full_state:
@@ -335,7 +365,8 @@ def _paper_step(m: LoopModel, carry: LoopCarry, w: dict, noise, settings: SimSet
     return z_new, mem_new, out
 
 
-def _sampled_step(m: LoopModel, carry: LoopCarry, w: dict, noise, settings: SimSettings):
+def _sampled_step(m: LoopModel, carry: LoopCarry, w: dict, noise, settings: SimSettings,
+                  held=None):  # fmt: skip
     full_state = m.gains.kind == "blf_full_state"
     estimate_fb = m.gains.feedback == "estimate"
     K = m.K
@@ -343,7 +374,7 @@ def _sampled_step(m: LoopModel, carry: LoopCarry, w: dict, noise, settings: SimS
     z = carry.z
     f, h, u, fh, hh, dh, ie = (z[i] for i in range(7))
     wk = jax.tree.map(lambda a: a[0, 0], w)
-    y = f + noise
+    y = _sense(f, held, noise)
     fb = fh if estimate_fb else y
     e = fb - wk["f_ref"]
     eps = fh - y
@@ -358,7 +389,7 @@ def _sampled_step(m: LoopModel, carry: LoopCarry, w: dict, noise, settings: SimS
 
     def field(zs, wi):
         f, h, u, fh, hh, dh, ie = (zs[i] for i in range(7))
-        ys = f + noise
+        ys = _sense(f, held, noise)
         h_dot = hysteresis_rate(m.plant, h, v)
         f_dot = force_rate(m.plant, f, u, v, h_dot, h, wi["delta"])
         eps = fh - ys
@@ -385,15 +416,22 @@ def step(
     """Advance the loop by one sample period; return the new carry and the signals at its start.
 
     ``inputs`` holds the signals at the stage times of this step (``stage_inputs``) and the
-    measurement ``noise`` [mN] added to f over the step. A step whose new state is not finite
-    is not taken: the state freezes and ``nonfinite_step`` records it.
+    measurement ``noise`` [mN] added to f over the step, and optionally the sensor ``delay``
+    (int32 scalar, in sample periods, 0 ≤ delay ≤ ``settings.max_delay``; default 0; clipped to
+    that range under tracing). With ``max_delay > 0`` and delay d > 0 the observer and the
+    controller see $y = f(t_n - dT) + \text{noise}$ held over the whole step (every RK stage
+    and substep); d = 0 is the undelayed loop ($y = f$ + noise at every stage). After the step
+    the buffer shifts in the true $f(t_n)$. A step whose new state is not finite is not taken:
+    the state freezes and ``nonfinite_step`` records it.
     """
     noise = inputs["noise"]
-    w = {k: v for k, v in inputs.items() if k != "noise"}
+    w = {k: v for k, v in inputs.items() if k not in ("noise", "delay")}
+    delay = inputs.get("delay", jnp.zeros((), jnp.int32))
+    held = _measurement(carry, delay, settings)
     if settings.mode == "paper":
-        z_new, mem_new, out = _paper_step(model, carry, w, noise, settings)
+        z_new, mem_new, out = _paper_step(model, carry, w, noise, settings, held)
     else:
-        z_new, mem_new, out = _sampled_step(model, carry, w, noise, settings)
+        z_new, mem_new, out = _sampled_step(model, carry, w, noise, settings, held)
     alive = carry.nonfinite_step < 0
     ok = jnp.all(jnp.isfinite(z_new)) & jnp.all(jnp.isfinite(mem_new))
     keep = alive & ok
@@ -402,13 +440,23 @@ def step(
         mem=jnp.where(keep, mem_new, carry.mem),
         n=carry.n + 1,
         nonfinite_step=jnp.where(alive & ~ok, carry.n, carry.nonfinite_step),
+        ybuf=_shift(carry, keep),
     )
     names = SIGNAL_NAMES if settings.save is None else settings.save
     return new, {k: out[k] for k in names}
 
 
+def _shift(carry: LoopCarry, keep) -> Array:
+    """The buffer after a step: the true f(t_n) in front, the oldest sample dropped."""
+    if carry.ybuf.shape[0] == 0:
+        return carry.ybuf
+    new = jnp.concatenate([carry.z[:1], carry.ybuf[:-1]])
+    return jnp.where(keep, new, carry.ybuf)
+
+
 @jax.jit(static_argnames=("settings",))
-def _simulate(params: LoopParams, scenario: Scenario, settings: SimSettings, noise) -> Trajectory:
+def _simulate(params: LoopParams, scenario: Scenario, settings: SimSettings, noise,
+              delay=None) -> Trajectory:  # fmt: skip
     dtype = jnp.result_type(params.plant.A, scenario.f0)
     model = prepare(params)
     carry = init(params, scenario, settings)
@@ -419,7 +467,10 @@ def _simulate(params: LoopParams, scenario: Scenario, settings: SimSettings, noi
     def body(c, x):
         n, nz = x[0], x[1]
         inp = x[2] if settings.hoist else stage_inputs(scenario, n, settings, dtype)
-        return step(model, c, dict(inp, noise=nz), settings)
+        inp = dict(inp, noise=nz)
+        if settings.max_delay > 0:
+            inp["delay"] = jnp.zeros((), jnp.int32) if delay is None else delay
+        return step(model, c, inp, settings)
 
     if settings.checkpoint:
         body = jax.checkpoint(body)
@@ -447,6 +498,7 @@ def simulate(
     settings: SimSettings = SimSettings(),
     noise: Array | None = None,
     check: bool = True,
+    delay: int | Array | None = None,
 ) -> Trajectory:
     """Simulate the closed loop on $t \\in [0, t_\\text{end}]$; samples every ``settings.period``.
 
@@ -454,8 +506,23 @@ def simulate(
     Pure and jitted; ``vmap`` and ``grad`` through it freely. With ``check=True`` and concrete
     (untraced) results, a divergence raises ``SimulationDiverged`` saying when and what; under
     a transformation (or with ``check=False``) read ``traj.nonfinite_step`` (-1 = finite).
+    ``delay``: the sensor delay in sample periods (``step``), an integer
+    0 ≤ delay ≤ ``settings.max_delay`` (``None`` = 0); may be traced (``vmap`` over delays).
     """
-    traj = _simulate(params, scenario, settings, noise)
+    if delay is not None and not isinstance(delay, jax.core.Tracer):
+        d = np.asarray(delay)
+        if (
+            d.ndim
+            or not np.issubdtype(d.dtype, np.integer)
+            or not 0 <= int(d) <= settings.max_delay
+        ):
+            raise ValueError(
+                f"delay must be an integer in [0, settings.max_delay = {settings.max_delay}], "
+                f"got {delay!r} (raise SimSettings.max_delay for longer delays)"
+            )
+    if delay is not None:
+        delay = jnp.asarray(delay, jnp.int32)
+    traj = _simulate(params, scenario, settings, noise, delay)
     if check and not isinstance(traj.nonfinite_step, jax.core.Tracer):
         check_finite(traj, params, settings)
     return traj

@@ -209,14 +209,20 @@ class ScenarioDistribution:
     """A distribution of scenarios: disturbance family, plant uncertainty, measurement noise
     ``noise_std`` [mN] (white Gaussian, one value per sample held over the step), and the
     initial error ``initial_error`` as a fraction of $l$: $e(0) \\sim U(-\\epsilon l, \\epsilon
-    l)$, $f(0) = f^d(0) + e(0)$ (``None``: the configuration's initial state)."""
+    l)$, $f(0) = f^d(0) + e(0)$ (``None``: the configuration's initial state), and the sensor
+    delay: an integer number of sample periods uniform on ``[0, delay_max]`` (0: none)."""
 
     disturbance: DisturbanceFamily = DisturbanceFamily()
     plant: PlantUncertainty = PlantUncertainty()
     noise_std: float = 0.0
     initial_error: float | None = None
+    delay_max: int = 0
 
     def __post_init__(self):
+        d = self.delay_max
+        if isinstance(d, bool) or not isinstance(d, (int, np.integer)) or d < 0:
+            raise ValueError(f"delay_max must be an integer >= 0 (sample periods), got {d!r}")
+        object.__setattr__(self, "delay_max", int(d))
         if not (math.isfinite(self.noise_std) and self.noise_std >= 0):
             raise ValueError(f"measurement noise std must be >= 0, got {self.noise_std!r}")
         if self.initial_error is not None and not 0.0 <= self.initial_error < 1.0:
@@ -233,12 +239,14 @@ class ScenarioDistribution:
 @pytree_dataclass
 class Draw:
     """One drawn scenario: the loop's parameters (true plant drawn, model as configured), the
-    scenario (disturbance, initial state), measurement-noise std [mN] and the noise key."""
+    scenario (disturbance, initial state), measurement-noise std [mN], the noise key and the
+    sensor delay [sample periods] (int32; the ``delay`` argument of ``simulate``)."""
 
     params: LoopParams
     scenario: Scenario
     noise_std: Array
     noise_key: Array
+    delay: Array
 
 
 def _scale(u, lo_hi):
@@ -345,12 +353,17 @@ def draw_plant(key: Array, unc: PlantUncertainty, base: PlantParams) -> tuple[Pl
     return plant_from_vector(jnp.where(mask, nominal * factor, nominal)), nominal
 
 
+#: ``fold_in`` tag of the sensor-delay stream of a draw's key.
+DELAY_STREAM = 0x5E1A
+
+
 def draw(key: Array, dist: ScenarioDistribution, params: LoopParams, scenario: Scenario,
          t_end: float) -> Draw:  # fmt: skip
     """Draw one scenario around the configuration's ``params`` and ``scenario``.
 
-    Keys: ``split(key, 4)`` → disturbance, plant, initial error, measurement noise. Pure and
-    traceable (vmap it, or use ``draw_batch``).
+    Keys: ``split(key, 4)`` → disturbance, plant, initial error, measurement noise; the sensor
+    delay (``delay_max > 0`` only) from ``fold_in(key, DELAY_STREAM)``, so that the other draws
+    are unchanged by it. Pure and traceable (vmap it, or use ``draw_batch``).
     """
     dtype = jnp.result_type(params.plant.A)
     k_d, k_p, k_e, k_n = jax.random.split(key, 4)
@@ -367,7 +380,12 @@ def draw(key: Array, dist: ScenarioDistribution, params: LoopParams, scenario: S
         e0 = dist.initial_error * l * jax.random.uniform(k_e, (), dtype, -1.0, 1.0)
         f0 = (scenario.reference.value(jnp.zeros((), dtype)) + e0).astype(dtype)
     new_scenario = replace(scenario, disturbance=disturbance, f0=f0)
-    return Draw(new_params, new_scenario, jnp.asarray(dist.noise_std, dtype), k_n)
+    if dist.delay_max > 0:
+        k_delay = jax.random.fold_in(key, DELAY_STREAM)
+        delay = jax.random.randint(k_delay, (), 0, dist.delay_max + 1, jnp.int32)
+    else:
+        delay = jnp.zeros((), jnp.int32)
+    return Draw(new_params, new_scenario, jnp.asarray(dist.noise_std, dtype), k_n, delay)
 
 
 def scenario_key(seed: int | Array, index: ArrayLike) -> Array:
@@ -415,6 +433,12 @@ def as_numpy(tree):
 # From a configuration table
 
 
+def _int_key(v, name: str) -> int:
+    if isinstance(v, bool) or not isinstance(v, int):
+        raise ValueError(f"{name} must be an integer >= 0, got {v!r}")
+    return v
+
+
 _FAMILY_KEYS = {f.name for f in dataclasses.fields(DisturbanceFamily)} - {"kind"}
 _PLANT_KEYS = ("uncertainty", "sets", "source", "names", "model_follows_set")
 
@@ -423,6 +447,7 @@ def distribution_from_table(table: dict, where: str = "scenarios") -> ScenarioDi
     """A ``ScenarioDistribution`` from a TOML table (``ConfigError`` naming the key)::
 
     noise_std = 0.01          # measurement noise [mN]
+    delay_max = 5             # sensor delay ~ U{0, ..., 5} sample periods
     initial_error = 0.5       # e(0) ~ U(-0.5 l, 0.5 l)
     [<where>.disturbance]     # family = "fixed" | "paper" | "sines" | "pulses" | "noise" |
     family = "paper"          #   "mixed", and that family's DisturbanceFamily fields
@@ -434,7 +459,7 @@ def distribution_from_table(table: dict, where: str = "scenarios") -> ScenarioDi
     from .config import ConfigError
 
     table = dict(table)
-    allowed = ("noise_std", "initial_error", "disturbance", "plant")
+    allowed = ("noise_std", "initial_error", "delay_max", "disturbance", "plant")
     for k in table:
         if k not in allowed:
             raise ConfigError(f"unknown key '{where}.{k}'; allowed: {', '.join(allowed)}")
@@ -470,6 +495,7 @@ def distribution_from_table(table: dict, where: str = "scenarios") -> ScenarioDi
             plant=plant,
             noise_std=float(table.get("noise_std", 0.0)),
             initial_error=None if ie is None else float(ie),
+            delay_max=_int_key(table.get("delay_max", 0), f"{where}.delay_max"),
         )
     except ConfigError:
         raise

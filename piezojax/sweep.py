@@ -93,6 +93,7 @@ def online_metrics(
     checkpoint: bool = False,
     cap: float | None = None,
     soft_after: float = 0.0,
+    delay: Array | int | None = None,
 ) -> dict[str, Array]:
     """Simulate like ``simulate`` and return the metrics (module docstring) without storing the
     trajectory. ``noise_key=None`` (or ``noise_std = 0`` with ``noise_key=None``) means no
@@ -101,8 +102,9 @@ def online_metrics(
     ``checkpoint``: ``jax.checkpoint`` each block (memory $O(\\sqrt N)$ for reverse-mode
     gradients through long horizons). ``cap``: the smooth maximum uses $\\min(|e|/l,$ ``cap``$)$
     (a bounded objective once the barrier is broken) over the samples with $t \\ge$
-    ``soft_after`` [s] (to look past the initial transient). Differentiable; jit it with ``settings``
-    static."""
+    ``soft_after`` [s] (to look past the initial transient). ``delay``: the sensor delay in
+    sample periods (``closed_loop.step``; needs ``settings.max_delay`` >= it, clipped to it under
+    tracing; ``None`` = 0). Differentiable; jit it with ``settings`` static."""
     dtype = jnp.result_type(params.plant.A, scenario.f0)
     s = settings.replace(save=_SAVE)
     N = s.n_steps
@@ -110,6 +112,8 @@ def online_metrics(
     if N % B:
         raise ValueError(f"block = {B} must divide n_steps = {N}")
     model = prepare(params)
+    if delay is not None:
+        delay = jnp.asarray(delay, jnp.int32)
     l = params.controller.l
     T = jnp.asarray(s.period, dtype)
 
@@ -151,7 +155,10 @@ def online_metrics(
     def one_step(state, x):
         carry, acc = state
         n, w, nz = x
-        carry, out = step(model, carry, dict(w, noise=nz), s)
+        inp = dict(w, noise=nz)
+        if s.max_delay > 0:
+            inp["delay"] = jnp.zeros((), jnp.int32) if delay is None else delay
+        carry, out = step(model, carry, inp, s)
         return (carry, accumulate(acc, out, n)), None
 
     def one_block(state, b):
@@ -205,8 +212,9 @@ def design_conditions(params: LoopParams) -> dict[str, Array]:
 
 #: Names a grid axis may set (``section.key``). ``plant.set``/``model.set``/``params.set`` take
 #: a Table I set number (1-4; ``params.set`` sets plant and model together, as Figure 7 does).
+#: ``sensor.delay`` takes an integer number of sample periods (``SimSettings.period``).
 GRID_SECTIONS = ("plant", "model", "observer", "controller", "disturbance", "initial", "noise",
-                 "params")  # fmt: skip
+                 "params", "sensor")  # fmt: skip
 _INITIAL_FIELDS = dict(f="f0", h="h0", f_hat="f_hat0", h_hat="h_hat0", delta_hat="delta_hat0")
 
 
@@ -229,6 +237,7 @@ def check_grid_name(name: str, params: LoopParams, scenario: Scenario, dist) -> 
         ),
         "initial": tuple(_INITIAL_FIELDS),
         "noise": ("std",),
+        "sensor": ("delay",),
     }
     if section == "disturbance":
         dist_fields = _disturbance_fields(scenario, dist)
@@ -277,6 +286,10 @@ class SweepSpec:
         for n, vals in axes:
             if not vals:
                 raise ValueError(f"grid axis {n!r} has no values")
+            if n == "sensor.delay" and any(v < 0 or v != round(v) for v in vals):
+                raise ValueError(
+                    f"grid axis 'sensor.delay' takes integers >= 0 (sample periods), got {vals}"
+                )
         if not (isinstance(self.draws, int) and self.draws >= 1):
             raise ValueError(f"draws must be an integer >= 1, got {self.draws!r}")
         if self.chunk is not None and not (isinstance(self.chunk, int) and self.chunk >= 1):
@@ -300,6 +313,12 @@ class SweepSpec:
             return np.zeros((1, 0))
         mesh = np.meshgrid(*[np.asarray(v) for _, v in self.axes], indexing="ij")
         return np.stack([m.reshape(-1) for m in mesh], axis=-1)
+
+    @property
+    def max_delay(self) -> int:
+        """The longest sensor delay [sample periods] any scenario of the sweep can have."""
+        grid = [int(round(v)) for n, vals in self.axes if n == "sensor.delay" for v in vals]
+        return max([self.distribution.delay_max, *grid])
 
     @property
     def noise_active(self) -> bool:
@@ -338,6 +357,8 @@ def _apply_after(d: Draw, name: str, value) -> Draw:
         return replace(d, scenario=replace(d.scenario, **{_INITIAL_FIELDS[key]: value}))
     if section == "noise":
         return replace(d, noise_std=value)
+    if section == "sensor":
+        return replace(d, delay=jnp.round(value).astype(jnp.int32))
     return d
 
 
@@ -369,7 +390,7 @@ def evaluate_one(seed, index, spec, params, scenario, settings, cell_values) -> 
     d = scenario_draw(seed, index, spec, params, scenario, settings, cell_values)
     key = d.noise_key if spec.noise_active else None
     m = online_metrics(d.params, d.scenario, settings, d.noise_std, key, beta=spec.beta,
-                       block=spec.block)  # fmt: skip
+                       block=spec.block, delay=d.delay)  # fmt: skip
     out = dict(m, **design_conditions(d.params))
     for n in PHYSICAL_NAMES:
         out[f"plant.{n}"] = getattr(d.params.plant, n)
@@ -377,6 +398,7 @@ def evaluate_one(seed, index, spec, params, scenario, settings, cell_values) -> 
         out["disturbance.gain"] = d.scenario.disturbance.gain
     out["initial.f"] = d.scenario.f0
     out["noise.std"] = d.noise_std
+    out["sensor.delay"] = d.delay
     return out
 
 
@@ -451,6 +473,13 @@ def make_chunk_fn(spec: SweepSpec, settings: SimSettings, mesh: Mesh | None) -> 
     )  # fmt: skip
 
 
+def with_max_delay(settings: SimSettings, spec: SweepSpec) -> SimSettings:
+    """``settings`` with ``max_delay`` at least the sweep's longest sensor delay."""
+    if spec.max_delay > settings.max_delay:
+        return settings.replace(max_delay=spec.max_delay)
+    return settings
+
+
 def _put_indices(idx: np.ndarray, mesh: Mesh | None):
     if mesh is None:
         return jnp.asarray(idx)
@@ -484,7 +513,10 @@ def run_sweep(
     ``mesh="auto"``: shard over all devices when there are several, else plain ``jit``;
     ``None``: one device; or a ``Mesh`` with axis ``"batch"``. ``progress``: a tqdm bar over
     chunks. The first chunk is compiled ahead of time and its compile time reported apart.
+    ``settings.max_delay`` is raised to ``spec.max_delay`` when the sweep asks for longer sensor
+    delays (the buffer only; results do not depend on it beyond that).
     """
+    settings = with_max_delay(settings, spec)
     if mesh == "auto":
         mesh = batch_mesh() if len(jax.devices()) > 1 else None
     n_dev = 1 if mesh is None else mesh.devices.size
@@ -743,9 +775,11 @@ def reproduce(spec: SweepSpec, params: LoopParams, scenario: Scenario, settings:
               index: int) -> tuple[Draw, Array | None]:  # fmt: skip
     """Scenario ``index`` of a sweep as a ``Draw`` and its measurement noise (the ``noise``
     argument of ``simulate``, ``None`` if the sweep has none): re-simulate any row of
-    ``sweep.csv`` with ``simulate(d.params, d.scenario, settings, noise)``."""
+    ``sweep.csv`` with ``simulate(d.params, d.scenario, with_max_delay(settings, spec), noise,
+    delay=int(d.delay))``."""
     from .scenarios import noise_sequence
 
+    settings = with_max_delay(settings, spec)
     cells = jnp.asarray(spec.cell_values(), jnp.result_type(params.plant.A))
     d = scenario_draw(spec.seed, jnp.asarray(index, jnp.int32), spec, params, scenario,
                       settings, cells)  # fmt: skip
