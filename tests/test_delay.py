@@ -1,16 +1,16 @@
 """Sensor delay (issue 5): the observer and controller see $y = f(t - dT)$ + noise, d an integer
 number of sample periods. A zero delay is today's loop exactly; the sampled mode with a delay
-agrees with an independent SciPy reference written here; delays vmap; sweeps grid over them."""
+agrees with the independent SciPy loop of ``reference_loop.py``; delays vmap; sweeps grid over
+them."""
 
 import dataclasses
-import math
 import tomllib
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from scipy.integrate import solve_ivp
+from reference_loop import SINES, _sines, sampled_reference
 
 from piezojax import (
     LoopParams,
@@ -19,7 +19,6 @@ from piezojax import (
     SimSettings,
     Squdel,
     SumOfSines,
-    observer_gain,
     parameter_set,
     simulate,
     trajectory_metrics,
@@ -34,7 +33,6 @@ from piezojax.scenarios import (
 )
 from piezojax.sweep import SweepSpec, online_metrics, parse_sweep_config, reproduce, run_sweep
 
-SINES = dict(amplitudes=(0.5, 0.3), omegas=(2.0, 5.0), phases=(0.1, 0.4), offset=1.0)
 Z0 = [1.5, 2.0, 0.0, 0.0, 0.0, 0.0, 0.0]
 
 
@@ -73,88 +71,7 @@ def test_invalid_delays_raise():
         ScenarioDistribution(delay_max=-2)
 
 
-# --- an independent sampled loop with a delayed sensor (SPEC §5 + the delay) -----------------
-
-
-def _coefficients(P):
-    d = {k: float(getattr(P, k)) for k in ("alpha1", "alpha2", "d_p", "p", "c_ob", "k_ob")}
-    e2 = d["alpha2"] + d["p"] * d["c_ob"]
-    e1 = d["alpha1"] + d["p"] * d["k_ob"]
-    return dict(a1=e1 / e2, a2=d["d_p"] * d["c_ob"] / e2, a3=d["d_p"] * d["k_ob"] / e2,
-                a4=d["c_ob"] / e2, a5=d["k_ob"] / e2, A=float(P.A), B=float(P.B),
-                G=float(P.Gamma))  # fmt: skip
-
-
-def _bouc_wen(c, h, v):
-    return c["A"] * v - c["B"] * abs(v) * h - c["G"] * v * abs(h)
-
-
-def _sat(s, L, M):
-    if abs(s) <= L:
-        return s
-    c = math.pi / (2 * (M - L))
-    return math.copysign(L + math.tanh(c * (abs(s) - L)) / c, s)
-
-
-def _squdel(t, kappa=0.09):
-    s, c = math.sin(t), math.cos(t)
-    d = c * c + kappa**2 * s * s
-    return c / math.sqrt(d) + 1.0, -(kappa**2) * s / (d * math.sqrt(d))
-
-
-def _sines(t):
-    a, w, p = SINES["amplitudes"], SINES["omegas"], SINES["phases"]
-    return SINES["offset"] + sum(
-        ai * math.sin(wi * t + pi) for ai, wi, pi in zip(a, w, p, strict=True)
-    )
-
-
-def delayed_reference(params, Ts, n_samples, delay):
-    """States at the samples: at $t_k$ the sensor gives $y_k = f(t_{k-d})$ ($f_0$ for k < d),
-    held over $[t_k, t_{k+1})$ for the controller (e, its $a_1 f$ term), the observer's
-    innovation and $\\int e$; plant and observer by ``solve_ivp`` (DOP853, 1e-12)."""
-    cp, cm = _coefficients(params.plant), _coefficients(params.model)
-    g = {k: float(getattr(params.controller, k)) for k in ("l", "k1", "k2", "L1", "M1", "L2", "M2")}
-    K1, K2, K3 = (float(x) for x in observer_gain(params.observer))
-    z = np.array(Z0, dtype=float)
-    v_prev = 0.0
-    zs = [z.copy()]
-    for k in range(n_samples):
-        tk = k * Ts
-        f, h, u, fh, hh, dh, ie = z
-        y = zs[max(k - delay, 0)][0]
-        fd, fd_rate = _squdel(tk)
-        e, eps = y - fd, fh - y
-        hh_rate = _bouc_wen(cm, hh, v_prev) - K2 * eps
-        gap = g["l"] ** 2 - e * e
-        s1 = _sat(-gap * g["k1"] * e, g["L1"], g["M1"])
-        s2 = _sat(-g["k2"] * e / gap, g["L2"], g["M2"])
-        ff = cm["a1"] * y - cm["a3"] * u + cm["a4"] * hh_rate + cm["a5"] * hh + fd_rate
-        v = (s1 + s2 + ff - dh) / cm["a2"]
-
-        def rhs(t, s, v=v, y=y):
-            f, h, u, fh, hh, dh, ie = s
-            h_rate = _bouc_wen(cp, h, v)
-            eps = fh - y
-            hh_rate = _bouc_wen(cm, hh, v) - K2 * eps
-            return [
-                -cp["a1"] * f + cp["a2"] * v + cp["a3"] * u - cp["a4"] * h_rate - cp["a5"] * h
-                + _sines(t),
-                h_rate,
-                v,
-                -cm["a1"] * fh + cm["a2"] * v + cm["a3"] * u - cm["a4"] * hh_rate - cm["a5"] * hh
-                + dh - K1 * eps,
-                hh_rate,
-                -K3 * eps,
-                y - _squdel(t)[0],
-            ]  # fmt: skip
-
-        sol = solve_ivp(rhs, (tk, tk + Ts), z, method="DOP853", rtol=1e-12, atol=1e-12)
-        assert sol.success, sol.message
-        z = sol.y[:, -1]
-        v_prev = v
-        zs.append(z.copy())
-    return np.array(zs)
+# --- against the independent sampled loop of reference_loop.py, with a delayed sensor --------
 
 
 def test_sampled_delay_matches_independent_reference():
@@ -164,7 +81,7 @@ def test_sampled_delay_matches_independent_reference():
     sc = Scenario.create(Squdel.create(), SumOfSines.create(**SINES))
     st = SimSettings(t_end=0.5, dt=1e-3, Ts=1e-2, mode="sampled", max_delay=4)
     traj = simulate(params, sc, st, delay=2)
-    ref = delayed_reference(params, st.Ts, st.n_steps, 2)
+    ref, _ = sampled_reference(params, lambda t, _: _sines(t), Z0, st.Ts, st.n_steps, delay=2)
     names = ("f", "h", "u", "f_hat", "h_hat", "delta_hat", "int_e")
     z = np.stack([np.asarray(traj[n]) for n in names], axis=1)
     err = np.abs(z - ref).max(axis=0)
