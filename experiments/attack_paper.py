@@ -15,6 +15,7 @@ import json
 import pathlib
 
 from piezojax import cli
+from piezojax.io import write_json  # noqa: E402
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 
@@ -59,7 +60,7 @@ def main(argv=None) -> int:
                     f"| {method} | {res['threshold']} | {res['held_below']:.4g} | "
                     f"{res['simulations']} |"
                 )
-    (args.out / "attack_summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    write_json(args.out / "attack_summary.json", summary)
     return 0
 
 

@@ -95,6 +95,7 @@ def main(argv=None) -> int:
     # throughput, float32 (the library never enables float64; this script does not either)
     import jax
 
+    from piezojax.io import write_json
     from piezojax.sweep import parse_sweep_config, run_sweep, summarize
 
     raw = tomllib.loads((ROOT / "configs" / "sweep_throughput.toml").read_text())
@@ -123,7 +124,7 @@ def main(argv=None) -> int:
         f"| {t['wall_s']:.1f} | {t['compile_s']:.1f} | {t['scenario_seconds_per_second']:.0f} |"
         f" {t['scenario_steps_per_second']:.3g} | {t['peak_rss_mib']:.0f} | {t['p_held']:.4f} |"
     )
-    (args.out / "scaling.json").write_text(json.dumps(result, indent=2) + "\n")
+    write_json(args.out / "scaling.json", result)
     return 0
 
 
