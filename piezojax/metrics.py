@@ -17,9 +17,13 @@ def trapezoid(y: Array, t: Array) -> Array:
     return jnp.sum(0.5 * (y[..., 1:] + y[..., :-1]) * jnp.diff(t, axis=-1), axis=-1)
 
 
-def trajectory_metrics(traj: Trajectory, l: Array, after: float = 1.0) -> dict[str, Array]:
+def trajectory_metrics(
+    traj: Trajectory, l: Array, after: float = 1.0, u_limit: float | None = None
+) -> dict[str, Array]:
     """``iae`` $\\int|e|dt$, ``ise`` $\\int e^2 dt$, ``max_abs_e``, ``max_abs_e_after_1s`` (after
-    ``after`` s), ``u_min``, ``u_max``, ``max_abs_u_dot``, ``peak_delta_hat``, ``barrier_held``
+    ``after`` s), ``u_min``, ``u_max``, ``max_abs_u_dot``, ``ise_u_dot`` $\\int v^2 dt$ [V²/s]
+    and ``voltage_excess`` $\\int \\max(|u| - u_\\mathrm{lim}, 0)^2 dt$ [V²·s] (0 without
+    ``u_limit``), ``peak_delta_hat``, ``barrier_held``
     ($|e| < l$ at every sample), ``first_violation_time`` (first t with $|e| \\ge l$, inf if none),
     ``finite`` (the simulation never went non-finite)."""
     t, e, u = traj["t"], traj["e"], traj["u"]
@@ -41,6 +45,9 @@ def trajectory_metrics(traj: Trajectory, l: Array, after: float = 1.0) -> dict[s
     )
     if "u_dot" in traj.signals:
         out["max_abs_u_dot"] = jnp.max(jnp.abs(traj["u_dot"]))
+        out["ise_u_dot"] = trapezoid(traj["u_dot"] ** 2, t)
+    excess = jnp.zeros_like(u) if u_limit is None else jnp.maximum(jnp.abs(u) - u_limit, 0.0)
+    out["voltage_excess"] = trapezoid(excess**2, t)
     if "delta_hat" in traj.signals:
         out["peak_delta_hat"] = jnp.max(jnp.abs(traj["delta_hat"]))
     return out

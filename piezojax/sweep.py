@@ -10,7 +10,9 @@ The engine has three layers, each a pure function of pytrees:
     ``iae`` $\int|e|dt$ [mN·s], ``ise`` $\int e^2dt$ [mN²·s] (trapezoidal on the sample grid),
     ``max_abs_e`` [mN], ``max_abs_e_after_1s``, ``barrier_held`` ($|e| < l$ at every sample),
     ``first_violation_time`` [s] (inf if none), ``max_abs_u`` [V], ``u_min``, ``u_max``,
-    ``max_abs_u_dot`` $\max|v|$ [V/s], ``finite``, and ``soft_max_ratio``
+    ``max_abs_u_dot`` $\max|v|$ [V/s], ``ise_u_dot`` $\int v^2 dt$ [V²/s] (control effort),
+    ``voltage_excess`` $\int \max(|u| - u_\mathrm{lim}, 0)^2 dt$ [V²·s] (0 without a limit),
+    ``finite``, and ``soft_max_ratio``
     $\frac1\beta\log\sum_n e^{\beta |e_n|/l}$ (a smooth upper bound of $\max|e|/l$, within
     $\log(N+1)/\beta$; what the attack ascends).
 
@@ -58,7 +60,8 @@ from .scenarios import (
 #: Metrics of ``online_metrics``, in CSV order.
 METRIC_NAMES = (
     "iae", "ise", "max_abs_e", "max_abs_e_after_1s", "barrier_held", "first_violation_time",
-    "max_abs_u", "u_min", "u_max", "max_abs_u_dot", "finite", "soft_max_ratio",
+    "max_abs_u", "u_min", "u_max", "max_abs_u_dot", "ise_u_dot", "voltage_excess", "finite",
+    "soft_max_ratio",
 )  # fmt: skip
 
 #: Outcomes of the design conditions recorded per scenario (SPEC §1, §5).
@@ -80,6 +83,13 @@ def block_length(n_steps: int, target: int = 100) -> int:
 # One run, metrics online
 
 
+def _excess(u: Array, u_limit) -> Array:
+    r"""$\max(|u| - u_\mathrm{lim}, 0)$ [V] (0 without a limit)."""
+    if u_limit is None:
+        return jnp.zeros_like(u)
+    return jnp.maximum(jnp.abs(u) - u_limit, 0.0)
+
+
 def online_metrics(
     params: LoopParams,
     scenario: Scenario,
@@ -94,6 +104,7 @@ def online_metrics(
     cap: float | None = None,
     soft_after: float = 0.0,
     delay: Array | int | None = None,
+    u_limit: float | Array | None = None,
 ) -> dict[str, Array]:
     """Simulate like ``simulate`` and return the metrics (module docstring) without storing the
     trajectory. ``noise_key=None`` (or ``noise_std = 0`` with ``noise_key=None``) means no
@@ -104,7 +115,8 @@ def online_metrics(
     (a bounded objective once the barrier is broken) over the samples with $t \\ge$
     ``soft_after`` [s] (to look past the initial transient). ``delay``: the sensor delay in
     sample periods (``closed_loop.step``; needs ``settings.max_delay`` >= it, clipped to it under
-    tracing; ``None`` = 0). Differentiable; jit it with ``settings`` static."""
+    tracing; ``None`` = 0). ``u_limit`` [V]: the voltage limit of ``voltage_excess`` (``None``:
+    no limit, 0). Differentiable; jit it with ``settings`` static."""
     dtype = jnp.result_type(params.plant.A, scenario.f0)
     s = settings.replace(save=_SAVE)
     N = s.n_steps
@@ -126,7 +138,7 @@ def online_metrics(
     acc0 = dict(
         sum_ae=zero, sum_e2=zero, max_ae=zero, max_ae_late=jnp.asarray(-jnp.inf, dtype),
         first=jnp.full((), -1, jnp.int32), u_min=jnp.asarray(jnp.inf, dtype),
-        u_max=jnp.asarray(-jnp.inf, dtype), max_v=zero,
+        u_max=jnp.asarray(-jnp.inf, dtype), max_v=zero, sum_v2=zero, sum_ux=zero,
         lse_m=jnp.asarray(_FLOOR, dtype), lse_s=zero,
     )  # fmt: skip
 
@@ -148,6 +160,8 @@ def online_metrics(
             u_min=jnp.minimum(acc["u_min"], u),
             u_max=jnp.maximum(acc["u_max"], u),
             max_v=jnp.maximum(acc["max_v"], jnp.abs(v)),
+            sum_v2=acc["sum_v2"] + w * v * v,
+            sum_ux=acc["sum_ux"] + w * _excess(u, u_limit) ** 2,
             lse_m=m,
             lse_s=acc["lse_s"] * jnp.exp(acc["lse_m"] - m) + jnp.exp(x - m),
         )  # fmt: skip
@@ -189,6 +203,8 @@ def online_metrics(
         u_min=acc["u_min"],
         u_max=acc["u_max"],
         max_abs_u_dot=acc["max_v"],
+        ise_u_dot=acc["sum_v2"] * T,
+        voltage_excess=acc["sum_ux"] * T,
         finite=carry.nonfinite_step < 0,
         soft_max_ratio=lse,
     )  # fmt: skip

@@ -103,11 +103,13 @@ def test_online_metrics_equal_trajectory_metrics():
     d = draw(scenario_key(0, 1), dist, config.params, config.scenario, 0.3)
     s = config.settings
     traj = simulate(d.params, d.scenario, s, noise_sequence(d, s.n_steps + 1))
-    ref = trajectory_metrics(traj, config.params.controller.l)
+    u_lim = 0.5 * float(jnp.max(jnp.abs(traj["u"])))  # half the peak: a non-zero excess
+    ref = trajectory_metrics(traj, config.params.controller.l, u_limit=u_lim)
     om = jax.jit(online_metrics, static_argnames=("settings", "block"))
-    got = om(d.params, d.scenario, s, d.noise_std, d.noise_key, block=30)
+    got = om(d.params, d.scenario, s, d.noise_std, d.noise_key, block=30, u_limit=u_lim)
+    assert float(ref["voltage_excess"]) > 0 and float(ref["ise_u_dot"]) > 0
     for k in ref:
-        if k in got:  # iae, ise: the same trapezoid summed in another order
+        if k in got:  # iae, ise, ise_u_dot, ...: the same trapezoid summed in another order
             np.testing.assert_allclose(float(got[k]), float(ref[k]), rtol=1e-13, err_msg=k)
     assert float(got["max_abs_u"]) == float(jnp.max(jnp.abs(traj["u"])))
     # the smooth maximum bounds max|e|/l from above, within log(N + 1)/beta
@@ -197,14 +199,15 @@ one = run_sweep(spec, config.params, config.scenario, config.settings, mesh=None
 import dataclasses
 spec4 = dataclasses.replace(spec, chunk=8)
 four = run_sweep(spec4, config.params, config.scenario, config.settings, mesh=batch_mesh())
-diff = max(float(np.nanmax(np.abs(np.where(np.isfinite(one.columns[k]),
-       one.columns[k].astype(float) - four.columns[k].astype(float), 0.0))))
-       for k in METRIC_NAMES)
+def rel(a, b):  # |a - b| relative to max(|a|, 1): the metrics range from 1e-3 to 1e5
+    a, b = a.astype(float), b.astype(float)
+    return np.where(np.isfinite(a), np.abs(a - b) / np.maximum(np.abs(a), 1.0), 0.0)
+diff = max(float(np.nanmax(rel(one.columns[k], four.columns[k]))) for k in METRIC_NAMES)
 same_inf = all(np.array_equal(~np.isfinite(one.columns[k].astype(float)),
                               ~np.isfinite(four.columns[k].astype(float))) for k in METRIC_NAMES)
 exact = all(np.array_equal(one.columns[k], four.columns[k], equal_nan=True) for k in METRIC_NAMES)
 print(json.dumps(dict(devices=len(jax.devices()), n_devices=four.n_devices, chunk=four.chunk,
-                      max_abs_diff=diff, same_inf=same_inf, exact=exact,
+                      max_rel_diff=diff, same_inf=same_inf, exact=exact,
                       max_abs_e=one.columns["max_abs_e"].tolist())))
 """
 
@@ -216,7 +219,7 @@ def test_sharded_over_four_cpu_devices_equals_one_device(chunked):
     assert proc.returncode == 0, proc.stderr[-3000:]
     r = json.loads(proc.stdout.strip().splitlines()[-1])
     assert r["devices"] == 4 and r["n_devices"] == 4 and r["chunk"] == 8
-    assert r["same_inf"] and r["max_abs_diff"] <= 1e-12, r
+    assert r["same_inf"] and r["max_rel_diff"] <= 1e-12, r
     # and equal to this process's single-device run
     np.testing.assert_allclose(r["max_abs_e"], chunked.columns["max_abs_e"], rtol=1e-12)
 
