@@ -208,14 +208,16 @@ class PlantUncertainty:
 class ScenarioDistribution:
     """A distribution of scenarios: disturbance family, plant uncertainty, measurement noise
     ``noise_std`` [mN] (white Gaussian, one value per sample held over the step), and the
-    initial error ``initial_error`` as a fraction of $l$: $e(0) \\sim U(-\\epsilon l, \\epsilon
-    l)$, $f(0) = f^d(0) + e(0)$ (``None``: the configuration's initial state), and the sensor
-    delay: an integer number of sample periods uniform on ``[0, delay_max]`` (0: none)."""
+    initial error ``initial_error`` as a fraction of $l$: a number $\\epsilon$ draws
+    $e(0) \\sim U(-\\epsilon l, \\epsilon l)$, a pair $(a, b)$ draws $e(0) \\sim U(a l, b l)$
+    ($-1 < a \\le b < 1$; stored as the pair), $f(0) = f^d(0) + e(0)$ (``None``: the
+    configuration's initial state), and the sensor delay: an integer number of sample periods
+    uniform on ``[0, delay_max]`` (0: none)."""
 
     disturbance: DisturbanceFamily = DisturbanceFamily()
     plant: PlantUncertainty = PlantUncertainty()
     noise_std: float = 0.0
-    initial_error: float | None = None
+    initial_error: float | tuple[float, float] | None = None
     delay_max: int = 0
 
     def __post_init__(self):
@@ -225,11 +227,27 @@ class ScenarioDistribution:
         object.__setattr__(self, "delay_max", int(d))
         if not (math.isfinite(self.noise_std) and self.noise_std >= 0):
             raise ValueError(f"measurement noise std must be >= 0, got {self.noise_std!r}")
-        if self.initial_error is not None and not 0.0 <= self.initial_error < 1.0:
-            raise ValueError(
-                f"initial error must be a fraction of l in [0, 1), got {self.initial_error!r} "
-                "(the barrier guarantee needs e(0) inside (-l, l), Assumption 4)"
-            )
+        ie = self.initial_error
+        if ie is not None:
+            if isinstance(ie, (int, float)) and not isinstance(ie, bool):
+                ie = (-float(ie), float(ie)) if ie >= 0 else (math.nan, math.nan)
+            try:
+                lo, hi = (float(x) for x in ie)
+            except (TypeError, ValueError):
+                lo = hi = math.nan
+            if not -1.0 < lo <= hi < 1.0:
+                raise ValueError(
+                    "initial error must be a fraction of l in [0, 1) or a pair -1 < low <= high "
+                    f"< 1, got {self.initial_error!r} (the barrier guarantee needs e(0) inside "
+                    "(-l, l), Assumption 4)"
+                )
+            object.__setattr__(self, "initial_error", (lo, hi))
+
+    def max_initial_error(self) -> float | None:
+        """$\\sup |e(0)|/l$ over the distribution (``None``: the configuration's initial state)."""
+        if self.initial_error is None:
+            return None
+        return max(abs(x) for x in self.initial_error)
 
 
 # --------------------------------------------------------------------------------------------
@@ -377,7 +395,10 @@ def draw(key: Array, dist: ScenarioDistribution, params: LoopParams, scenario: S
     f0 = scenario.f0
     if dist.initial_error is not None:
         l = params.controller.l
-        e0 = dist.initial_error * l * jax.random.uniform(k_e, (), dtype, -1.0, 1.0)
+        lo, hi = dist.initial_error
+        r = jax.random.uniform(k_e, (), dtype, -1.0, 1.0)
+        # symmetric: hi * l * r exactly (the draws of the one-number form)
+        e0 = l * (hi * r if lo == -hi else lo + 0.5 * (hi - lo) * (r + 1.0))
         f0 = (scenario.reference.value(jnp.zeros((), dtype)) + e0).astype(dtype)
     new_scenario = replace(scenario, disturbance=disturbance, f0=f0)
     if dist.delay_max > 0:
@@ -448,7 +469,7 @@ def distribution_from_table(table: dict, where: str = "scenarios") -> ScenarioDi
 
     noise_std = 0.01          # measurement noise [mN]
     delay_max = 5             # sensor delay ~ U{0, ..., 5} sample periods
-    initial_error = 0.5       # e(0) ~ U(-0.5 l, 0.5 l)
+    initial_error = 0.5       # e(0) ~ U(-0.5 l, 0.5 l); or [-0.9, -0.2]: U(-0.9 l, -0.2 l)
     [<where>.disturbance]     # family = "fixed" | "paper" | "sines" | "pulses" | "noise" |
     family = "paper"          #   "mixed", and that family's DisturbanceFamily fields
     gain = [0.5, 3.0]
@@ -494,7 +515,7 @@ def distribution_from_table(table: dict, where: str = "scenarios") -> ScenarioDi
             disturbance=family,
             plant=plant,
             noise_std=float(table.get("noise_std", 0.0)),
-            initial_error=None if ie is None else float(ie),
+            initial_error=ie if isinstance(ie, list) else None if ie is None else float(ie),
             delay_max=_int_key(table.get("delay_max", 0), f"{where}.delay_max"),
         )
     except ConfigError:

@@ -118,6 +118,23 @@ def test_initial_error_inside_the_barrier(base, mixed):
     assert np.all(np.abs(e0) <= 0.8 * l) and np.abs(e0).max() > 0.7 * l
 
 
+def test_initial_error_range(base):
+    params, scenario = base
+    dist = ScenarioDistribution(initial_error=(-0.9, -0.3))
+    assert dist.max_initial_error() == 0.9 and ScenarioDistribution().max_initial_error() is None
+    d = draw_batch(5, jnp.arange(200), dist, params, scenario, 10.0)
+    r = (np.asarray(d.scenario.f0) - float(scenario.reference.value(0.0))) / float(
+        params.controller.l
+    )
+    assert np.all((r >= -0.9) & (r <= -0.3)) and r.min() < -0.85 and r.max() > -0.35
+    # the one-number form is the symmetric pair
+    sym = ScenarioDistribution(initial_error=0.5)
+    assert sym.initial_error == (-0.5, 0.5)
+    for bad in ((-1.0, 0.2), (0.3, -0.3), (0.2, 1.0), -0.1):
+        with pytest.raises(ValueError, match="initial error"):
+            ScenarioDistribution(initial_error=bad)
+
+
 def test_mixed_family_uses_each_family_by_weight(mixed):
     dist = mixed.scenario.disturbance
     n_sines = DisturbanceFamily().n_sines
@@ -170,6 +187,7 @@ def test_distribution_from_table_and_its_errors():
         (dict(plant=dict(sets=[5])), "sets"),
         (dict(plant=dict(names=["k"])), "unknown plant parameters"),
         (dict(initial_error=1.0), "initial error"),
+        (dict(initial_error=[0.5, -0.5]), "initial error"),
         (dict(disturbance=dict(family="paper", gain=[3.0, 1.0])), "low <= high"),
     ]
     for table, needle in bad:
