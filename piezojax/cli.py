@@ -234,6 +234,9 @@ from . import cli_sweep  # noqa: E402,F401  (registers sweep, attack)
 # isort: split
 from . import cli_identify  # noqa: E402,F401  (registers fit, predict)
 
+# isort: split
+from . import cli_tune  # noqa: E402,F401  (registers tune)
+
 # --------------------------------------------------------------------------------------------
 # Entry point
 
