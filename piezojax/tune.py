@@ -532,11 +532,15 @@ def gain_values(gm: GainMap, params: LoopParams) -> dict[str, float]:
 
 def tune(spec: TuneSpec, params: LoopParams, scenario: Scenario, settings: SimSettings,
          progress: bool = True, log: Callable[[str], None] | None = None,
-         sets: dict | None = None, tuner: Tuner | None = None) -> TuneResult:  # fmt: skip
+         sets: dict | None = None, tuner: Tuner | None = None,
+         norm: dict | None = None) -> TuneResult:  # fmt: skip
     """Tune ``spec.gains`` from the gains in ``params`` (module docstring).
 
     ``sets`` (optional): pre-drawn ``{"train", "validation", "test"}`` draws (default: drawn from
-    ``spec.seed``); ``tuner`` a ``Tuner`` to reuse (same spec, settings and base)."""
+    ``spec.seed``); ``tuner`` a ``Tuner`` to reuse (same spec, settings and base); ``norm`` the
+    objective's ``ise0``/``effort0`` (default: the initial gains' training means; pass one law's
+    to give several laws the same objective). ``history["z"]`` holds the gains' ``z`` at every
+    validation."""
     t0 = time.perf_counter()
     gm = spec.gains
     gm.check(params)
@@ -545,14 +549,14 @@ def tune(spec: TuneSpec, params: LoopParams, scenario: Scenario, settings: SimSe
     if sets is None:
         sets = {k: draw_set(spec, k, params, scenario, settings.t_end) for k in SET_TAGS}
     before = {k: tuner.evaluate(z0, v) for k, v in sets.items()}
-    norm = normalisers(before["train"])
+    norm = normalisers(before["train"]) if norm is None else dict(norm)
     opt = optimizer(spec)
     z = jnp.asarray(z0)
     state = opt.init(z)
     rng = np.random.default_rng(spec.seed if spec.minibatch_seed is None else spec.minibatch_seed)
     n_train = spec.n_train
     hist = dict(iteration=[], train=[], nonfinite=[], validation_iteration=[], validation=[],
-                validation_nonfinite=[], simulations=[])  # fmt: skip
+                validation_nonfinite=[], simulations=[], z=[np.asarray(z0)])  # fmt: skip
     best_val, best_val_c = z, tuner.cost(before["validation"], norm)[0]
     hist["validation_iteration"].append(0)
     hist["validation"].append(best_val_c)
@@ -581,6 +585,7 @@ def tune(spec: TuneSpec, params: LoopParams, scenario: Scenario, settings: SimSe
             hist["validation_iteration"].append(it)
             hist["validation"].append(c)
             hist["validation_nonfinite"].append(nb)
+            hist["z"].append(np.asarray(z))
             if nb == 0 and c < best_val_c:
                 best_val, best_val_c = z, c
         if bar is not None:
