@@ -110,3 +110,21 @@ __all__ += [
     "draw_batch", "gradient_attack", "noise_sequence", "online_metrics", "random_search",
     "run_sweep",
 ]  # fmt: skip
+
+from .tune import (  # noqa: E402
+    GainMap,
+    Objective,
+    Tuner,
+    TuneResult,
+    TuneSpec,
+    draw_set,
+    load_tune_config,
+    parse_tune_config,
+    tune,
+)
+from .tune import random_search as random_gain_search  # noqa: E402
+
+__all__ += [
+    "GainMap", "Objective", "TuneResult", "TuneSpec", "Tuner", "draw_set", "load_tune_config",
+    "parse_tune_config", "random_gain_search", "tune",
+]  # fmt: skip

@@ -459,6 +459,8 @@ class Tuner:
         c = np.asarray(scenario_cost({k: jnp.asarray(v) for k, v in m.items()},
                                      self.spec.objective, norm, self.settings.t_end))  # fmt: skip
         ok = np.asarray(m["finite"]) & np.isfinite(c)
+        if not ok.any():
+            return math.nan, int(ok.size)
         w = np.asarray(aggregate_weights(jnp.asarray(c), jnp.asarray(ok), self.spec))
         return float(np.sum(w * np.where(ok, c, 0.0))), int((~ok).sum())
 
@@ -620,8 +622,8 @@ def random_search(spec: TuneSpec, params: LoopParams, scenario: Scenario, settin
                   block: int = 8) -> dict:  # fmt: skip
     """``n_candidates`` gain vectors drawn uniformly in the map's coordinates
     ($\\mathrm{sigmoid}(z_i) \\sim U(0, 1)$: the same box as ``tune``), each evaluated on the
-    whole of ``draws`` (default: the training set) with the exact law. Returns the candidates'
-    objectives in draw order, the best-so-far curve against the number of simulations
+    whole of ``draws`` (default: the training set) with the exact law; a candidate under which
+    any scenario goes non-finite scores inf. Returns the candidates' objectives in draw order, the best-so-far curve against the number of simulations
     (candidates × scenarios) and the best candidate."""
     gm = spec.gains
     tuner = Tuner(spec, params, scenario, settings) if tuner is None else tuner
@@ -635,7 +637,8 @@ def random_search(spec: TuneSpec, params: LoopParams, scenario: Scenario, settin
     for s in range(0, n_candidates, block):
         m = tuner.evaluate_many(zs[s : s + block], draws)
         for j in range(m["ise"].shape[0]):
-            costs[s + j] = tuner.cost({k: v[j] for k, v in m.items()}, norm)[0]
+            c, n_bad = tuner.cost({k: v[j] for k, v in m.items()}, norm)
+            costs[s + j] = c if n_bad == 0 else np.inf  # a candidate that diverges anywhere loses
     n = _size(draws)
     best = np.minimum.accumulate(np.where(np.isfinite(costs), costs, np.inf))
     i = int(np.argmin(np.where(np.isfinite(costs), costs, np.inf)))

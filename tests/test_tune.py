@@ -283,6 +283,12 @@ def test_a_diverging_scenario_is_reported_not_averaged(problem, tuner):
     assert np.isfinite(float(value)) and np.all(np.isfinite(np.asarray(g)))
     np.testing.assert_allclose(float(value), float(v3), rtol=1e-12)
     np.testing.assert_allclose(np.asarray(g), np.asarray(g3), rtol=1e-10, atol=1e-14)
+    # an evaluation whose every scenario diverged has no objective (not 0: it must never win)
+    fake = {k: np.ones(3) for k in ("ise", "ise_u_dot", "voltage_excess", "soft_max_ratio")}
+    c, n_bad = tuner.cost(dict(fake, finite=np.zeros(3, bool)), norm)
+    assert math.isnan(c) and n_bad == 3
+    c, n_bad = tuner.cost(dict(fake, finite=np.asarray([True, False, True])), norm)
+    assert np.isfinite(c) and n_bad == 1
 
 
 def test_tuning_lowers_the_objective_and_random_search_uses_the_same_box(problem, tuner):
