@@ -37,6 +37,7 @@ from piezojax.tune import (  # noqa: E402
     load_tune_config,
     parse_tune_config,
     random_search,
+    summary,
     tune,
 )
 from piezojax.tune_plots import (  # noqa: E402
@@ -104,6 +105,7 @@ def main() -> None:
         grads.append(dict(seed=seed, simulations=sims, best=best_sel, wall_time_s=wall,
                           train_objective=res.metrics["train"]["after"]["objective"],
                           test_objective=res.metrics["test"]["after"]["objective"],
+                          test=res.metrics["test"]["after"],
                           gains=res.gains_tuned))  # fmt: skip
         runs.append(res)
         print(f"gradient seed {seed}: train objective {grads[-1]['train_objective']:.4f}, test "
@@ -135,10 +137,16 @@ def main() -> None:
         r = random_search(spec, config.params, config.scenario, s, n_cand, seed=seed,
                           draws=sets["train"], norm=norm, tuner=tuner)  # fmt: skip
         wall = time.perf_counter() - t0
-        at_budget = float(r["best_so_far"][np.searchsorted(r["simulations"], budget, "right") - 1])
+        k = np.searchsorted(r["simulations"], budget, "right") - 1  # last candidate in budget
+        at_budget = float(r["best_so_far"][k])
+        z_eq = r["zs"][int(np.argmin(np.where(np.isfinite(r["costs"][: k + 1]),
+                                              r["costs"][: k + 1], np.inf)))]  # fmt: skip
+        test_eq = tuner.evaluate(z_eq, sets["test"])
         randoms.append(dict(seed=seed, simulations=r["simulations"], best_so_far=r["best_so_far"],
                             at_equal_budget=at_budget, best=r["best_cost"],
-                            best_gains=r["best_gains"], wall_time_s=wall))  # fmt: skip
+                            best_gains=r["best_gains"], wall_time_s=wall,
+                            test_at_equal_budget=dict(summary(test_eq),
+                                                      objective=tuner.cost(test_eq, norm)[0])))  # fmt: skip
         print(f"random seed {seed}: best at equal budget ({budget}) {at_budget:.4f}, best of "
               f"{n_cand} ({n_cand * spec.n_train} simulations) {r['best_cost']:.4f}")  # fmt: skip
     target = max(g["train_objective"] for g in grads)  # the worst gradient seed

@@ -642,7 +642,7 @@ def random_search(spec: TuneSpec, params: LoopParams, scenario: Scenario, settin
     n = _size(draws)
     best = np.minimum.accumulate(np.where(np.isfinite(costs), costs, np.inf))
     i = int(np.argmin(np.where(np.isfinite(costs), costs, np.inf)))
-    return dict(costs=costs, best_so_far=best, simulations=(np.arange(n_candidates) + 1) * n,
+    return dict(costs=costs, zs=zs, best_so_far=best, simulations=(np.arange(n_candidates) + 1) * n,
                 best_z=zs[i], best_gains=gain_values(gm, gm(params, jnp.asarray(zs[i]))),
                 best_cost=float(best[-1]))  # fmt: skip
 

@@ -115,6 +115,9 @@ def plot_search_comparison(gradient: Sequence[Mapping], random: Sequence[Mapping
                 label="random search, best so far" if i == 0 else None)  # fmt: skip
     ax.set_xscale("log")
     ax.set_yscale("log")
+    lows = [np.min(g["best"]) for g in gradient] + [np.min(r["best_so_far"]) for r in random]
+    top = 3.0 * max(g["best"][0] for g in gradient)  # random search starts far above: cut
+    ax.set_ylim(0.9 * min(lows), top)
     ax.set_xlabel("closed-loop simulations (scenarios × candidates or × gradient steps)")
     ax.set_ylabel("training objective")
     ax.legend(fontsize=8)
