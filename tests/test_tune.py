@@ -267,6 +267,22 @@ def test_gradient_matches_finite_differences(problem, tuner):
     assert float(jnp.dot(g, d)) == pytest.approx(fd, rel=1e-5, abs=1e-9)
 
 
+def test_checkpointed_blocks_give_the_same_gradient(problem, tuner):
+    """``tune.checkpoint = true`` (``jax.checkpoint`` around each block of online metrics, for
+    memory) changes nothing but memory."""
+    config, spec, _ = problem
+    s = config.settings
+    ck = Tuner(dataclasses.replace(spec, checkpoint=True), config.params, config.scenario, s)
+    draws = draw_set(spec, "train", config.params, config.scenario, s.t_end)
+    batch = jax.tree.map(lambda a: a[:4], draws)
+    norm = dict(ise0=1e-3, effort0=50.0)
+    z = jnp.asarray(spec.gains.inverse(config.params)) + 0.1
+    v0, g0, _ = tuner._grad_step(z, batch, norm)
+    v1, g1, _ = ck._grad_step(z, batch, norm)
+    np.testing.assert_allclose(float(v1), float(v0), rtol=1e-13)
+    np.testing.assert_allclose(np.asarray(g1), np.asarray(g0), rtol=1e-10, atol=1e-14)
+
+
 def test_a_diverging_scenario_is_reported_not_averaged(problem, tuner):
     config, spec, _ = problem
     s = config.settings
