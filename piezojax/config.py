@@ -249,13 +249,17 @@ def parse_config(raw: dict) -> Config:
     return Config(params=params, scenario=scenario, settings=settings, dtype=sim["dtype"], raw=raw)
 
 
-def load_config(path: str | pathlib.Path) -> Config:
-    """Read and validate a TOML file (``ConfigError`` on anything wrong, naming the key)."""
+def read_toml(path: str | pathlib.Path) -> dict:
+    """The TOML mapping of a file (``ConfigError`` if it is missing or not valid TOML)."""
     path = pathlib.Path(path)
     try:
-        raw = tomllib.loads(path.read_text())
+        return tomllib.loads(path.read_text())
     except FileNotFoundError:
         raise ConfigError(f"config file not found: {path}") from None
     except tomllib.TOMLDecodeError as err:
         raise ConfigError(f"{path} is not valid TOML: {err}") from None
-    return parse_config(raw)
+
+
+def load_config(path: str | pathlib.Path) -> Config:
+    """Read and validate a TOML file (``ConfigError`` on anything wrong, naming the key)."""
+    return parse_config(read_toml(path))

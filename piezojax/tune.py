@@ -760,19 +760,9 @@ def parse_tune_config(raw: dict):
 
 def load_tune_config(path):
     """``parse_tune_config`` of a TOML file (``ConfigError`` on anything wrong)."""
-    import pathlib
-    import tomllib
+    from .config import read_toml
 
-    from .config import ConfigError
-
-    path = pathlib.Path(path)
-    try:
-        raw = tomllib.loads(path.read_text())
-    except FileNotFoundError:
-        raise ConfigError(f"config file not found: {path}") from None
-    except tomllib.TOMLDecodeError as err:
-        raise ConfigError(f"{path} is not valid TOML: {err}") from None
-    return parse_tune_config(raw)
+    return parse_tune_config(read_toml(path))
 
 
 def tuned_config(raw: dict, params: LoopParams, gains: dict[str, float]) -> dict:
