@@ -249,6 +249,20 @@ def parse_config(raw: dict) -> Config:
     return Config(params=params, scenario=scenario, settings=settings, dtype=sim["dtype"], raw=raw)
 
 
+def split_config(raw: dict, section: str, allowed, what: str) -> tuple[Config, dict]:
+    """A simulate configuration plus one extra section (``[sweep]``, ``[tune]``): the parsed
+    ``Config`` of every other section and the extra section's table, whose keys must be among
+    ``allowed`` (``what`` names the kind of config in the error)."""
+    raw = dict(raw)
+    if section not in raw:
+        raise ConfigError(f"missing section [{section}] ({what} is a simulate config plus it)")
+    table = dict(raw.pop(section))
+    for k in table:
+        if k not in allowed:
+            raise ConfigError(f"unknown key '{section}.{k}'; allowed: {', '.join(allowed)}")
+    return parse_config(raw), table
+
+
 def read_toml(path: str | pathlib.Path) -> dict:
     """The TOML mapping of a file (``ConfigError`` if it is missing or not valid TOML)."""
     path = pathlib.Path(path)

@@ -741,17 +741,10 @@ def parse_sweep_config(raw: dict):
         [sweep.scenarios]        # scenarios.distribution_from_table
         ...
     """
-    from .config import ConfigError, parse_config
+    from .config import ConfigError, split_config
     from .scenarios import distribution_from_table
 
-    raw = dict(raw)
-    if "sweep" not in raw:
-        raise ConfigError("missing section [sweep] (a sweep config is a simulate config plus it)")
-    sw = dict(raw.pop("sweep"))
-    for k in sw:
-        if k not in _SWEEP_KEYS:
-            raise ConfigError(f"unknown key 'sweep.{k}'; allowed: {', '.join(_SWEEP_KEYS)}")
-    config = parse_config(raw)
+    config, sw = split_config(raw, "sweep", _SWEEP_KEYS, "a sweep config")
     dist = distribution_from_table(sw.get("scenarios", {}), "sweep.scenarios")
     axes_t = sw.get("axis", [])
     if isinstance(axes_t, dict):

@@ -687,17 +687,10 @@ def parse_tune_config(raw: dict):
 
     Returns ``(config, spec, extras)`` with ``extras`` the ``random_search`` table.
     """
-    from .config import ConfigError, parse_config
+    from .config import ConfigError, split_config
     from .scenarios import distribution_from_table
 
-    raw = dict(raw)
-    if "tune" not in raw:
-        raise ConfigError("missing section [tune] (a tuning config is a simulate config plus it)")
-    tt = dict(raw.pop("tune"))
-    for k in tt:
-        if k not in _TUNE_KEYS:
-            raise ConfigError(f"unknown key 'tune.{k}'; allowed: {', '.join(_TUNE_KEYS)}")
-    config = parse_config(raw)
+    config, tt = split_config(raw, "tune", _TUNE_KEYS, "a tuning config")
     dist = distribution_from_table(tt.get("scenarios", {}), "tune.scenarios")
     kind = config.params.controller.kind
     names = tt.get("gains", [*OBSERVER_GAINS, *LAW_GAINS[kind]])
