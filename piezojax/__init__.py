@@ -128,3 +128,10 @@ __all__ += [
     "GainMap", "Objective", "TuneResult", "TuneSpec", "Tuner", "draw_set", "load_tune_config",
     "parse_tune_config", "random_gain_search", "tune",
 ]  # fmt: skip
+
+from .compare import CompareSpec, compare_models, load_compare_config  # noqa: E402
+from .hysteresis_models import HYSTERESIS_MODELS  # noqa: E402
+from .params import GeneralizedPlantParams  # noqa: E402
+
+__all__ += ["CompareSpec", "GeneralizedPlantParams", "HYSTERESIS_MODELS", "compare_models",
+            "load_compare_config"]  # fmt: skip

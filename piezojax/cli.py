@@ -237,6 +237,9 @@ from . import cli_identify  # noqa: E402,F401  (registers fit, predict)
 # isort: split
 from . import cli_tune  # noqa: E402,F401  (registers tune)
 
+# isort: split
+from . import cli_compare  # noqa: E402,F401  (registers compare)
+
 # --------------------------------------------------------------------------------------------
 # Entry point
 

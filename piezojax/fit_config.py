@@ -2,7 +2,8 @@ r"""Fit configurations (TOML) for ``piezojax fit``: parse, validate, default.
 
 Sections (unknown keys and sections raise :class:`~piezojax.config.ConfigError` naming them):
 
-``[model]`` ``name`` (``force``, ``displacement``, ``oscillator``), ``method`` (``rk4``,
+``[model]`` ``name`` (``force``, ``displacement``, ``oscillator``, or any other model of
+``id_models.MODELS``, e.g. those of ``hysteresis_models``), ``method`` (``rk4``,
 ``dopri5``, ``euler``; default ``rk4``), ``substeps`` (RK steps per sample, default 1),
 ``sampling`` (``zoh``, ``linear``, ``fourier``; default the model's), ``dtype`` (``float64``
 default, or ``float32``).
@@ -42,6 +43,14 @@ DEFAULT_COLUMNS = {
     "displacement": dict(time="time_s", input="voltage_V", output="displacement_um"),
     "oscillator": dict(time="time_s", input="force_N", output="displacement_m"),
 }
+
+
+def default_columns(model: Model) -> dict[str, str]:
+    """Column names ``NAME_UNIT`` from the model's input and output (``time_s``,
+    ``voltage_V``, ``displacement_um`` for the displacement models of ``hysteresis_models``)."""
+    return dict(time="time_s", input=f"{model.input_name}_{model.input_unit}",
+                output=f"{model.output_name}_{model.output_unit}")  # fmt: skip
+
 
 _MODEL_KEYS = ("name", "method", "substeps", "sampling", "dtype")
 _DATA_KEYS = ("file", "time", "input", "output", "time_unit", "input_unit", "output_unit",
@@ -153,7 +162,7 @@ def parse_fit_config(raw: dict, base: pathlib.Path | None = None) -> FitConfig:
         raise ConfigError(f"'model.dtype' must be 'float64' or 'float32', got {dtype!r}")
 
     d = _check_keys("data", raw.get("data", {}), _DATA_KEYS)
-    cols = dict(DEFAULT_COLUMNS[model.name])
+    cols = dict(DEFAULT_COLUMNS.get(model.name) or default_columns(model))
     for role in ("time", "input", "output"):
         if role in d:
             cols[role] = _typed(f"data.{role}", d[role], str)

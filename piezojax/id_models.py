@@ -230,6 +230,11 @@ OSCILLATOR = Model(
 #: The models by name (what ``[model] name`` in a fit config selects).
 MODELS: dict[str, Model] = {m.name: m for m in (FORCE, DISPLACEMENT, OSCILLATOR)}
 
+# The models beyond classical Bouc-Wen (issue 6); imported here so that MODELS lists them.
+from .hysteresis_models import HYSTERESIS_MODELS  # noqa: E402
+
+MODELS.update(HYSTERESIS_MODELS)
+
 
 def get_model(name: str) -> Model:
     """The model called ``name`` (one of ``MODELS``)."""

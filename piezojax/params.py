@@ -64,15 +64,86 @@ class ForceCoefficients:
     Gamma: Array
 
 
+@pytree_dataclass
+class GeneralizedPlantParams:
+    r"""A plant beyond the classical law (issue 6): the nine parameters of ``PlantParams`` plus
+    the Bouc-Wen exponent ``n`` [-] and the quadratic (asymmetric) input term ``d2`` [µm/V²]:
+
+    $\alpha_2 \rho' + \alpha_1 \rho = d_p u + d_2 u^2 - h - p F$,
+    $h' = A u' - B |u'|\,|h|^{n-1} h - \Gamma u' |h|^n$ ($B$, $\Gamma$ in µm$^{1-n}$/V),
+    object $c_{ob} \rho' + k_{ob} \rho = F$.
+
+    Used as ``LoopParams.plant``, ``force_coefficients`` maps it to
+    ``GeneralizedForceCoefficients`` and ``plant.hysteresis_rate``/``plant.force_rate``
+    dispatch on that type; with ``n = 1``, ``d2 = 0`` the closed loop is the classical one bit
+    for bit. The classical ``PlantParams`` path is untouched.
+    """
+
+    alpha1: Array
+    alpha2: Array
+    d_p: Array
+    p: Array
+    c_ob: Array
+    k_ob: Array
+    A: Array
+    B: Array
+    Gamma: Array
+    n: Array
+    d2: Array
+
+    @classmethod
+    def create(cls, dtype=None, *, n=1.0, d2=0.0, **values) -> GeneralizedPlantParams:
+        """Build from floats (the nine names of ``PHYSICAL_NAMES``, and ``n``, ``d2``)."""
+        base = PlantParams.create(dtype=dtype, **values)
+        return cls.from_plant(base, n=n, d2=d2)
+
+    @classmethod
+    def from_plant(cls, P: PlantParams, n=1.0, d2=0.0) -> GeneralizedPlantParams:
+        """The classical plant ``P`` with exponent ``n`` and quadratic term ``d2`` added."""
+        dtype = jnp.result_type(P.A)
+        extra = dict(n=jnp.asarray(n, dtype=dtype), d2=jnp.asarray(d2, dtype=dtype))
+        return cls(**{k: getattr(P, k) for k in PHYSICAL_NAMES}, **extra)
+
+    def as_dict(self) -> dict[str, float]:
+        return {n: float(getattr(self, n)) for n in (*PHYSICAL_NAMES, "n", "d2")}
+
+
+@pytree_dataclass
+class GeneralizedForceCoefficients:
+    r"""``ForceCoefficients`` of a ``GeneralizedPlantParams`` plant, plus its ``n`` and ``d2``:
+
+    $f' = -a_1 f + a_2 u' + a_3 u - a_4 h' - a_5 h + \delta + d_2 (2 a_4 u u' + a_5 u^2)$
+    (the object operator $c_{ob} \frac{d}{dt} + k_{ob}$ applied to $d_2 u^2$, divided by $e_2$).
+    """
+
+    a1: Array
+    a2: Array
+    a3: Array
+    a4: Array
+    a5: Array
+    A: Array
+    B: Array
+    Gamma: Array
+    n: Array
+    d2: Array
+
+
 def force_coefficients(P: PlantParams) -> ForceCoefficients:
     r"""$a_1 \ldots a_5$ from the physical parameters (SPEC §1; the letter's $a_2 = f_2^2/e_2$,
     $a_3 = f_1^2/e_2$ are typos, erratum 2).
 
     $e_2 = \alpha_2 + p c_{ob}$, $e_1 = \alpha_1 + p k_{ob}$, $a_1 = e_1/e_2$,
     $a_2 = d_p c_{ob}/e_2$, $a_3 = d_p k_{ob}/e_2$, $a_4 = c_{ob}/e_2$, $a_5 = k_{ob}/e_2$.
+    A ``GeneralizedPlantParams`` gives ``GeneralizedForceCoefficients`` (the same $a_i$, and
+    its ``n``, ``d2``).
     """
     e2 = P.alpha2 + P.p * P.c_ob
     e1 = P.alpha1 + P.p * P.k_ob
+    if isinstance(P, GeneralizedPlantParams):
+        return GeneralizedForceCoefficients(
+            a1=e1 / e2, a2=P.d_p * P.c_ob / e2, a3=P.d_p * P.k_ob / e2, a4=P.c_ob / e2,
+            a5=P.k_ob / e2, A=P.A, B=P.B, Gamma=P.Gamma, n=P.n, d2=P.d2,
+        )  # fmt: skip
     return ForceCoefficients(
         a1=e1 / e2,
         a2=P.d_p * P.c_ob / e2,
