@@ -69,6 +69,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .bouc_wen import abs_power_m1
+from .id_models import DISPLACEMENT_SPECS
 from .identify import Model, ParamSpec
 
 inf = math.inf
@@ -77,6 +78,13 @@ inf = math.inf
 U_REF = 100.0
 #: Play operators of the default Prandtl-Ishlinskii model.
 PI_OPERATORS = 12
+
+
+def _displacement_model(**fields) -> Model:
+    """A ``Model`` from voltage [V] to displacement [µm], the input linear between samples (the
+    measured actuator's record): every model of this module."""
+    return Model(input_name="voltage", output_name="displacement", input_unit="V",
+                 output_unit="um", input_sampling="linear", **fields)  # fmt: skip
 
 
 def _scalar(x) -> float:
@@ -93,17 +101,7 @@ def _classical_q_rate(p, q, u, du):
 
 
 # Specs shared with ``id_models.DISPLACEMENT`` (generic orders of magnitude: 20 µm over 150 V).
-_BW_SPECS = (
-    ParamSpec("alpha1", 1.0, 0.0, inf, fixed=True),
-    ParamSpec("alpha2", 1e-3, 1e-6, 1.0),
-    ParamSpec("k", 0.1, -inf, inf, scale=0.1),
-    ParamSpec("a", 1e-4, 0.0, inf),
-    ParamSpec("g", 0.0, -inf, inf, scale=1e-4),
-    ParamSpec("B", 1e-3, -inf, inf, scale=1e-3),
-    ParamSpec("offset", 0.0, -inf, inf, scale=1.0),
-    ParamSpec("rho0", 0.0, -inf, inf, fixed=True, scale=1.0),
-    ParamSpec("q0", 0.0, -inf, inf, fixed=True, scale=1.0),
-)
+_BW_SPECS = DISPLACEMENT_SPECS
 _BW_NAMES = tuple(s.name for s in _BW_SPECS)
 _BW_GAUGE = ("alpha1 = 1 and unit coefficient of h (h in um), loop form q = A u - h: k = d_p - A, "
              "a = A B, g = A Gamma, B (as model 'displacement')")  # fmt: skip
@@ -140,7 +138,7 @@ def gbw_physical(p: Mapping[str, float], u0: float = 0.0) -> dict[str, float]:
                 h0=A * u0 - _scalar(p["q0"]))  # fmt: skip
 
 
-DISPLACEMENT_GBW = Model(
+DISPLACEMENT_GBW = _displacement_model(
     name="displacement_gbw",
     param_names=(*_BW_NAMES, "n"),
     initial_names=("rho0", "q0"),
@@ -148,11 +146,6 @@ DISPLACEMENT_GBW = Model(
     vector_field=_gbw_field,
     initial_state=lambda p: (p["rho0"], p["q0"]),
     output=lambda p, x: x[0] + p["offset"],
-    input_name="voltage",
-    output_name="displacement",
-    input_unit="V",
-    output_unit="um",
-    input_sampling="linear",
     defaults=(*_BW_SPECS, ParamSpec("n", 1.0, 0.25, 4.0)),
     gauge=_BW_GAUGE + "; exponent n with s = (u - (B/a) q)/U, U = 100 V fixed: a = B_n A^n "
     "U^(n-1), g = Gamma_n A^n U^(n-1), B = a/A (h in um fixes the scale: no gauge in n)",
@@ -176,7 +169,7 @@ def asym_physical(p: Mapping[str, float], u0: float = 0.0) -> dict[str, float]:
     return dict(_classical_physical(p, u0), k2=float(p["k2"]))
 
 
-DISPLACEMENT_ASYM = Model(
+DISPLACEMENT_ASYM = _displacement_model(
     name="displacement_asym",
     param_names=(*_BW_NAMES, "k2"),
     initial_names=("rho0", "q0"),
@@ -184,11 +177,6 @@ DISPLACEMENT_ASYM = Model(
     vector_field=_asym_field,
     initial_state=lambda p: (p["rho0"], p["q0"]),
     output=lambda p, x: x[0] + p["offset"],
-    input_name="voltage",
-    output_name="displacement",
-    input_unit="V",
-    output_unit="um",
-    input_sampling="linear",
     defaults=(*_BW_SPECS, ParamSpec("k2", 0.0, -inf, inf, scale=1e-5)),
     gauge=_BW_GAUGE + "; k2 [um/V^2] multiplies u^2 in the actuator equation (no gauge)",
     physical=asym_physical,
@@ -211,7 +199,7 @@ def creep_physical(p: Mapping[str, float], u0: float = 0.0) -> dict[str, float]:
     return dict(_classical_physical(p, u0), kc=float(p["kc"]), tau_c=float(p["tau_c"]))
 
 
-DISPLACEMENT_CREEP = Model(
+DISPLACEMENT_CREEP = _displacement_model(
     name="displacement_creep",
     param_names=(*_BW_NAMES, "kc", "tau_c", "c0"),
     initial_names=("rho0", "q0", "c0"),
@@ -219,11 +207,6 @@ DISPLACEMENT_CREEP = Model(
     vector_field=_creep_field,
     initial_state=lambda p: (p["rho0"], p["q0"], p["c0"]),
     output=lambda p, x: x[0] + x[2] + p["offset"],
-    input_name="voltage",
-    output_name="displacement",
-    input_unit="V",
-    output_unit="um",
-    input_sampling="linear",
     defaults=(
         *_BW_SPECS,
         ParamSpec("kc", 0.0, -inf, inf, scale=0.01),
@@ -252,7 +235,7 @@ def two_pole_physical(p: Mapping[str, float], u0: float = 0.0) -> dict[str, floa
     return dict(_classical_physical(p, u0), tau2=float(p["tau2"]))
 
 
-DISPLACEMENT_2POLE = Model(
+DISPLACEMENT_2POLE = _displacement_model(
     name="displacement_2pole",
     param_names=(*_BW_NAMES, "tau2", "rho10"),
     initial_names=("rho0", "rho10", "q0"),
@@ -260,11 +243,6 @@ DISPLACEMENT_2POLE = Model(
     vector_field=_two_pole_field,
     initial_state=lambda p: (p["rho0"], p["rho10"], p["q0"]),
     output=lambda p, x: x[0] + p["offset"],
-    input_name="voltage",
-    output_name="displacement",
-    input_unit="V",
-    output_unit="um",
-    input_sampling="linear",
     defaults=(
         *_BW_SPECS,
         ParamSpec("tau2", 1e-3, 2e-4, 1.0),
@@ -336,7 +314,7 @@ def prandtl_ishlinskii_model(n_operators: int = PI_OPERATORS, name: str | None =
                     weights_um_per_V=[float(p[n]) for n in wn],
                     static_gain_um_per_V=float(sum(float(p[n]) for n in wn)))  # fmt: skip
 
-    return Model(
+    return _displacement_model(
         name=name or "prandtl_ishlinskii",
         param_names=(
             "alpha1",
@@ -354,11 +332,6 @@ def prandtl_ishlinskii_model(n_operators: int = PI_OPERATORS, name: str | None =
         vector_field=field,
         initial_state=initial,
         output=lambda p, x: x[0] + p["offset"],
-        input_name="voltage",
-        output_name="displacement",
-        input_unit="V",
-        output_unit="um",
-        input_sampling="linear",
         defaults=(
             ParamSpec("alpha1", 1.0, 0.0, inf, fixed=True),
             ParamSpec("alpha2", 1e-3, 1e-6, 1.0),
@@ -390,7 +363,7 @@ def _sparse_field(p, x, w):
     return (p["c0"] + p["c1"] * rho + p["c2"] * u + p["c3"] * du + p["c4"] * rho * jnp.abs(rho),)
 
 
-SPARSE_REGRESSION = Model(
+SPARSE_REGRESSION = _displacement_model(
     name="sparse_regression",
     param_names=("c0", "c1", "c2", "c3", "c4", "rho0"),
     initial_names=("rho0",),
@@ -398,11 +371,6 @@ SPARSE_REGRESSION = Model(
     vector_field=_sparse_field,
     initial_state=lambda p: (p["rho0"],),
     output=lambda p, x: x[0],
-    input_name="voltage",
-    output_name="displacement",
-    input_unit="V",
-    output_unit="um",
-    input_sampling="linear",
     defaults=(
         ParamSpec("c0", 0.0, -inf, inf, scale=10.0),  # [um/s]
         ParamSpec("c1", -100.0, -inf, inf, scale=10.0),  # [1/s]

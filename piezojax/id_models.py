@@ -159,6 +159,20 @@ def displacement_from_physical(
                 offset=offset, rho0=rho0, q0=-h0)  # fmt: skip
 
 
+#: The ``displacement`` model's default specs: generic orders of magnitude (20 µm over 150 V);
+#: shared by the Bouc-Wen variants of ``hysteresis_models``.
+DISPLACEMENT_SPECS = (
+    ParamSpec("alpha1", 1.0, 0.0, inf, fixed=True),
+    ParamSpec("alpha2", 1e-3, 1e-6, 1.0),
+    ParamSpec("k", 0.1, -inf, inf, scale=0.1),
+    ParamSpec("a", 1e-4, 0.0, inf),
+    ParamSpec("g", 0.0, -inf, inf, scale=1e-4),
+    ParamSpec("B", 1e-3, -inf, inf, scale=1e-3),
+    ParamSpec("offset", 0.0, -inf, inf, scale=1.0),
+    ParamSpec("rho0", 0.0, -inf, inf, fixed=True, scale=1.0),
+    ParamSpec("q0", 0.0, -inf, inf, fixed=True, scale=1.0),
+)
+
 DISPLACEMENT = Model(
     name="displacement",
     param_names=("alpha1", "alpha2", "k", "a", "g", "B", "offset", "rho0", "q0"),
@@ -172,17 +186,7 @@ DISPLACEMENT = Model(
     input_unit="V",
     output_unit="um",
     input_sampling="linear",
-    defaults=(
-        ParamSpec("alpha1", 1.0, 0.0, inf, fixed=True),
-        ParamSpec("alpha2", 1e-3, 1e-6, 1.0),
-        ParamSpec("k", 0.1, -inf, inf, scale=0.1),
-        ParamSpec("a", 1e-4, 0.0, inf),
-        ParamSpec("g", 0.0, -inf, inf, scale=1e-4),
-        ParamSpec("B", 1e-3, -inf, inf, scale=1e-3),
-        ParamSpec("offset", 0.0, -inf, inf, scale=1.0),
-        ParamSpec("rho0", 0.0, -inf, inf, fixed=True, scale=1.0),
-        ParamSpec("q0", 0.0, -inf, inf, fixed=True, scale=1.0),
-    ),
+    defaults=DISPLACEMENT_SPECS,
     gauge=(
         "alpha1 = 1 (scale of the actuator equation) and unit coefficient of h (h in um), in "
         "the loop form q = A u - h: k = d_p - A, a = A B, g = A Gamma, B (regular at the "
