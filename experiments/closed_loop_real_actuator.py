@@ -16,8 +16,11 @@ come from it). Plants: the nominal set 1 (plant = model, the letter's case), the
 with the classical fit, and with each richer Bouc-Wen-family fit that the closed-loop plant
 can host (``params.GeneralizedPlantParams``: exponent n, quadratic term d2), and, to attribute
 the change, set 1 with the classical fit's alpha2 only, then with its alpha2, d_p and A (set 1's
-B, Gamma kept). Creep, second pole
-and Prandtl-Ishlinskii models add states that the loop's plant does not have; they are not run.
+B, Gamma kept), and the Prandtl-Ishlinskii fit as a plant with internal play states
+(``drive_plants.PIPlantParams``: Y = w0 u + sum w_i z_i replaces d_p u - h, the plays virgin at
+u = 0), and the creep and two-pole fits likewise (``drive_plants.CreepPlantParams``,
+``TwoPolePlantParams``: q(0) = -h(0) as the classical rows' hysteresis, the extra linear
+state in equilibrium; for two poles the object acts on the output pole tau2).
 
 Loop: ``mode = "sampled"`` (clean digital controller, Ts = dt = 1 ms, rk4), the paper's
 reference, disturbance and initial state, 10 s. Reported: max|e|, max|e| after 1 s, ISE, whether
@@ -37,10 +40,12 @@ import jax
 
 jax.config.update("jax_enable_x64", True)
 
+import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from piezojax.closed_loop import SimulationDiverged, simulate  # noqa: E402
 from piezojax.config import load_config  # noqa: E402
+from piezojax.drive_plants import CreepPlantParams, PIPlantParams, TwoPolePlantParams  # noqa: E402
 from piezojax.io import prepare_output_dir, write_json, write_text  # noqa: E402
 from piezojax.metrics import trajectory_metrics  # noqa: E402
 from piezojax.params import TABLE_I, GeneralizedPlantParams, PlantParams  # noqa: E402
@@ -48,7 +53,44 @@ from piezojax.plots import new_figure, save_figure  # noqa: E402
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 #: The models of the comparison that the closed-loop plant can host, and how.
-HOSTABLE = ("displacement", "displacement_gbw", "displacement_asym")
+HOSTABLE = ("displacement", "displacement_gbw", "displacement_asym", "displacement_creep",
+            "displacement_2pole", "prandtl_ishlinskii")  # fmt: skip
+
+
+def drive_contact_plant(row: dict, h0: float, dtype=None):
+    """The creep or two-pole fit (compare.json row) in contact with set 1's object
+    (``drive_plants``): q(0) = -h(0) at u = 0 (the classical rows' initial hysteresis), the
+    creep state at rest (0) or the drive's pole in equilibrium (q(0))."""
+    p = row["params"]
+    s1 = TABLE_I[1]
+    values = dict(alpha1=1.0, alpha2=p["alpha2"], p=s1["p"], c_ob=s1["c_ob"], k_ob=s1["k_ob"],
+                  k=p["k"], a=p["a"], g=p["g"], B=p["B"], x0=[-h0, 0.0])  # fmt: skip
+    if row["model"] == "displacement_creep":
+        values.update(kc=p["kc"], tau_c=p["tau_c"])
+        return CreepPlantParams.create(dtype=dtype, **values), values
+    # the drive's pole in equilibrium with its drive k u + q = q(0) at u = 0
+    values.update(tau2=p["tau2"], x0=[-h0, -h0])
+    return TwoPolePlantParams.create(dtype=dtype, **values), values
+
+
+def any_contact_plant(row: dict, h0: float):
+    if row["model"] == "prandtl_ishlinskii":
+        return pi_contact_plant(row)
+    if row["model"] in ("displacement_creep", "displacement_2pole"):
+        return drive_contact_plant(row, h0)
+    return contact_plant(row)
+
+
+def pi_contact_plant(row: dict, dtype=None):
+    """The Prandtl-Ishlinskii fit (compare.json row) in contact with set 1's object: weights
+    w1..w_{N-1} on thresholds i r_max/N, the linear weight w0, eps and alpha2 from the fit."""
+    p = row["params"]
+    N = sum(1 for k in p if k.startswith("w") and k[1:].isdigit())
+    s1 = TABLE_I[1]
+    values = dict(alpha1=1.0, alpha2=p["alpha2"], p=s1["p"], c_ob=s1["c_ob"], k_ob=s1["k_ob"],
+                  w0=p["w0"], weights=[p[f"w{i}"] for i in range(1, N)],
+                  thresholds=[i * p["r_max"] / N for i in range(1, N)], eps=p["eps"])  # fmt: skip
+    return PIPlantParams.create(dtype=dtype, **values), values
 
 
 def contact_plant(row: dict, dtype=None):
@@ -66,8 +108,11 @@ def contact_plant(row: dict, dtype=None):
     )
 
 
-def run(cfg, plant, settings):
+def run(cfg, plant, settings, h0=None):
     params = dataclasses.replace(cfg.params, plant=plant)
+    if h0 is not None:  # the initial hysteresis offset (sensitivity rows)
+        cfg = dataclasses.replace(cfg, scenario=dataclasses.replace(
+            cfg.scenario, h0=jnp.asarray(h0, jnp.result_type(cfg.scenario.h0))))  # fmt: skip
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         try:
@@ -109,11 +154,15 @@ def main():
             values = dict(TABLE_I[1], **change)
             plants.append((label, PlantParams.create(**values), values, None))
     for r in rows:
-        P, values = contact_plant(r)
+        P, values = any_contact_plant(r, float(cfg.scenario.h0))
         plants.append((f"real actuator, {r['label']}", P, values, r))
     results, trajs = [], []
+    # sensitivity to the initial hysteresis h(0) (the paper's 2 um, or a relaxed actuator, 0)
+    for r in [r for r in rows if r["model"] in ("displacement", "prandtl_ishlinskii")]:
+        P, values = any_contact_plant(r, 0.0)
+        plants.append((f"real actuator, {r['label']}, h(0) = 0", P, dict(values, h0=0.0), r))
     for label, P, values, r in plants:
-        traj, m, caught = run(cfg, P, settings)
+        traj, m, caught = run(cfg, P, settings, h0=values.get("h0"))
         results.append(dict(plant=label, model=r["model"] if r else "set 1",
                             nrmse_test=r["nrmse_test"] if r else None,
                             plant_params=values, metrics=m, warnings=caught))  # fmt: skip
@@ -151,7 +200,16 @@ def main():
     write_text(out / "closed_loop_real_actuator.md", table + "\n" + note + "\n")
 
     fig, axes = new_figure(3, 1, sharex=True, figsize=(8.5, 8.0))
-    colors = ("#222222", "#1f77b4", "#d62728", "#2ca02c", "#9467bd")
+    colors = (
+        "#222222",
+        "#1f77b4",
+        "#d62728",
+        "#2ca02c",
+        "#9467bd",
+        "#ff7f0e",
+        "#8c564b",
+        "#e377c2",
+    )
     t_ref = None
     for i, (label, traj) in enumerate(trajs):
         if traj is None:

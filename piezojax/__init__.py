@@ -135,3 +135,7 @@ from .params import GeneralizedPlantParams  # noqa: E402
 
 __all__ += ["CompareSpec", "GeneralizedPlantParams", "HYSTERESIS_MODELS", "compare_models",
             "load_compare_config"]  # fmt: skip
+
+from .drive_plants import CreepPlantParams, PIPlantParams, TwoPolePlantParams  # noqa: E402
+
+__all__ += ["CreepPlantParams", "PIPlantParams", "TwoPolePlantParams"]

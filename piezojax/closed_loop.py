@@ -227,9 +227,11 @@ def prepare(params: LoopParams) -> LoopModel:
 def init(params: LoopParams, scenario: Scenario, settings: SimSettings) -> LoopCarry:
     """The carry at t = 0 (u = 0, ∫e = 0, memories 0 as Simulink's Memory blocks)."""
     s = scenario
-    dtype = jnp.result_type(s.f0, s.h0, params.plant.A)
+    dtype = jnp.result_type(s.f0, s.h0, params.plant.p)
     zero = jnp.zeros((), dtype)
     z = jnp.stack([s.f0, s.h0, zero, s.f_hat0, s.h_hat0, s.delta_hat0, zero]).astype(dtype)
+    if hasattr(params.plant, "force_coefficients"):  # a plant with internal states after the 7
+        z = jnp.concatenate([z, params.plant.force_coefficients().internal_state().astype(dtype)])
     return LoopCarry(
         z=z, mem=jnp.zeros(2, dtype), n=jnp.zeros((), jnp.int32),
         nonfinite_step=jnp.full((), -1, jnp.int32),
@@ -321,6 +323,19 @@ def _sense(f, held, noise):
     return jnp.where(now, f, y_old) + noise
 
 
+def _n_internal(c) -> int:
+    """Internal hysteresis states of the plant after the loop's seven (0: classical plants;
+    ``drive_plants``: plays, creep, poles)."""
+    return getattr(c, "n_internal", 0)
+
+
+def _plant_h_rate(c, h, u, v, x):
+    """$(h', x')$ of the true plant: Bouc-Wen (``x`` is None) or a plant with internal states."""
+    if x is None:
+        return hysteresis_rate(c, h, v), None
+    return c.rates(x, u, v)
+
+
 def _paper_step(m: LoopModel, carry: LoopCarry, w: dict, noise, settings: SimSettings,
                 held=None):  # fmt: skip
     full_state = m.gains.kind == "blf_full_state"
@@ -335,8 +350,11 @@ def _paper_step(m: LoopModel, carry: LoopCarry, w: dict, noise, settings: SimSet
 
     # The state travels through the stages as a tuple of 7 scalars (under vmap: 7 contiguous
     # batch vectors), not a stacked (7,) array; see _materialize for why v and dz are barriered.
+    n_x = _n_internal(m.plant)
+
     def field(z, wi):
-        f, h, u, fh, hh, dh, ie = z
+        f, h, u, fh, hh, dh, ie = z[:7]
+        x = z[7] if n_x else None
         y = _sense(f, held, noise)
         fb = fh if estimate_fb else y
         e = fb - wi["f_ref"]
@@ -348,19 +366,20 @@ def _paper_step(m: LoopModel, carry: LoopCarry, w: dict, noise, settings: SimSet
             m.gains, m.model, e=e, f=fb, u=u_in(u), f_ref_rate=wi["f_ref_rate"], int_e=ie, **est
         )
         v = _materialize(pred, v, barrier)
-        h_dot = hysteresis_rate(m.plant, h, v)
+        h_dot, x_dot = _plant_h_rate(m.plant, h, u, v, x)
         f_dot = force_rate(m.plant, f, u, v, m_h, h, wi["delta"])
         eps = fh - y
         hh_dot = nonsmooth.clip(hysteresis_rate(m.model, hh, v) - K[1] * eps, lim)
         fh_dot = nonsmooth.clip(force_rate(m.model, fh, u, v, m_hh, hh, dh) - K[0] * eps, lim)
         dh_dot = -K[2] * eps
-        dz = _materialize(pred, (f_dot, h_dot, v, fh_dot, hh_dot, dh_dot, y - wi["f_ref"]), barrier)
+        dz = (f_dot, h_dot, v, fh_dot, hh_dot, dh_dot, y - wi["f_ref"])
+        dz = _materialize(pred, dz + ((x_dot,) if n_x else ()), barrier)
         return dz, _signals(z, v, h_dot, hh_dot, wi, aux)
 
     w0 = jax.tree.map(lambda a: a[0], w)
-    z0 = tuple(carry.z[i] for i in range(7))
+    z0 = tuple(carry.z[i] for i in range(7)) + ((carry.z[7:],) if n_x else ())
     z_new, out = rk_step(field, z0, settings.dt, w0, tableau(settings.method))
-    z_new = jnp.stack(z_new)
+    z_new = jnp.concatenate([jnp.stack(z_new[:7]), z_new[7]]) if n_x else jnp.stack(z_new)
     mem_new = jnp.stack([nonsmooth.clip(out["h_dot"], lim), out["h_hat_dot"]])
     return z_new, mem_new, out
 
@@ -372,7 +391,9 @@ def _sampled_step(m: LoopModel, carry: LoopCarry, w: dict, noise, settings: SimS
     K = m.K
     v_prev = carry.mem[0]
     z = carry.z
+    n_x = _n_internal(m.plant)
     f, h, u, fh, hh, dh, ie = (z[i] for i in range(7))
+    x = z[7:] if n_x else None
     wk = jax.tree.map(lambda a: a[0, 0], w)
     y = _sense(f, held, noise)
     fb = fh if estimate_fb else y
@@ -380,7 +401,7 @@ def _sampled_step(m: LoopModel, carry: LoopCarry, w: dict, noise, settings: SimS
     eps = fh - y
     hh_dot_est = hysteresis_rate(m.model, hh, v_prev) - K[1] * eps
     if full_state:
-        est = dict(h=h, h_rate=hysteresis_rate(m.plant, h, v_prev), delta=wk["delta"])
+        est = dict(h=h, h_rate=_plant_h_rate(m.plant, h, u, v_prev, x)[0], delta=wk["delta"])
     else:
         est = dict(h=hh, h_rate=hh_dot_est, delta=dh)
     v, aux = control_law(
@@ -390,14 +411,14 @@ def _sampled_step(m: LoopModel, carry: LoopCarry, w: dict, noise, settings: SimS
     def field(zs, wi):
         f, h, u, fh, hh, dh, ie = (zs[i] for i in range(7))
         ys = _sense(f, held, noise)
-        h_dot = hysteresis_rate(m.plant, h, v)
+        h_dot, x_dot = _plant_h_rate(m.plant, h, u, v, zs[7:] if n_x else None)
         f_dot = force_rate(m.plant, f, u, v, h_dot, h, wi["delta"])
         eps = fh - ys
         hh_dot = hysteresis_rate(m.model, hh, v) - K[1] * eps
         fh_dot = force_rate(m.model, fh, u, v, hh_dot, hh, dh) - K[0] * eps
         dz = jnp.stack([f_dot, h_dot, jnp.broadcast_to(v, f.shape), fh_dot, hh_dot,
                         -K[2] * eps, ys - wi["f_ref"]])  # fmt: skip
-        return dz, None
+        return (jnp.concatenate([dz, x_dot]) if n_x else dz), None
 
     tab = tableau(settings.method)
 
@@ -405,7 +426,7 @@ def _sampled_step(m: LoopModel, carry: LoopCarry, w: dict, noise, settings: SimS
         return rk_step(field, zs, settings.dt, wj, tab)[0], None
 
     z_new, _ = jax.lax.scan(substep, z, w)
-    out = _signals(z, v, hysteresis_rate(m.plant, h, v), hh_dot_est, wk, aux)
+    out = _signals(z, v, _plant_h_rate(m.plant, h, u, v, x)[0], hh_dot_est, wk, aux)
     mem_new = jnp.stack([v, jnp.zeros_like(v)])
     return z_new, mem_new, out
 
@@ -457,7 +478,7 @@ def _shift(carry: LoopCarry, keep) -> Array:
 @jax.jit(static_argnames=("settings",))
 def _simulate(params: LoopParams, scenario: Scenario, settings: SimSettings, noise,
               delay=None) -> Trajectory:  # fmt: skip
-    dtype = jnp.result_type(params.plant.A, scenario.f0)
+    dtype = jnp.result_type(params.plant.p, scenario.f0)
     model = prepare(params)
     carry = init(params, scenario, settings)
     N = settings.n_steps

@@ -137,6 +137,10 @@ def force_coefficients(P: PlantParams) -> ForceCoefficients:
     A ``GeneralizedPlantParams`` gives ``GeneralizedForceCoefficients`` (the same $a_i$, and
     its ``n``, ``d2``).
     """
+    if hasattr(
+        P, "force_coefficients"
+    ):  # a plant with its own (drive_plants: PI, creep, two poles)
+        return P.force_coefficients()
     e2 = P.alpha2 + P.p * P.c_ob
     e1 = P.alpha1 + P.p * P.k_ob
     if isinstance(P, GeneralizedPlantParams):

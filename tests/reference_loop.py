@@ -57,11 +57,14 @@ def _paper_disturbance(t, t_mid, G=1.0):
     return G * (2 * math.cos(t) + 1 + level)
 
 
-def sampled_reference(params, disturbance, z0, Ts, n_samples, delay=None):
+def sampled_reference(params, disturbance, z0, Ts, n_samples, delay=None, plant=None):
     """States at $t_k$, $k = 0 \\ldots$ ``n_samples``, and the held $v_k$; ``disturbance(t,
     t_mid)``; the reference is the nominal squdel. ``delay=None``: the observer sees the
-    continuous f between samples (the undelayed loop); an integer d: the held $f(t_{k-d})$."""
-    cp, cm = _coefficients(params.plant), _coefficients(params.model)
+    continuous f between samples (the undelayed loop); an integer d: the held $f(t_{k-d})$.
+    ``plant``: ``(coefficients, rate)`` of a true plant with internal states appended to the
+    seven (``rate(x, u, v) -> (h', x')``), instead of ``params.plant``'s Bouc-Wen."""
+    cp = _coefficients(params.plant) if plant is None else plant[0]
+    cm = _coefficients(params.model)
     g = {k: float(getattr(params.controller, k)) for k in ("l", "k1", "k2", "L1", "M1", "L2", "M2")}
     K1, K2, K3 = (float(x) for x in observer_gain(params.observer))
     z = np.array(z0, dtype=float)
@@ -69,7 +72,7 @@ def sampled_reference(params, disturbance, z0, Ts, n_samples, delay=None):
     zs, vs = [z.copy()], []
     for k in range(n_samples):
         tk = k * Ts
-        f, h, u, fh, hh, dh, ie = z
+        f, h, u, fh, hh, dh, ie = z[:7]
         y = f if delay is None else zs[max(k - delay, 0)][0]
         fd, fd_rate = _squdel(tk)
         e, eps = y - fd, fh - y
@@ -82,9 +85,12 @@ def sampled_reference(params, disturbance, z0, Ts, n_samples, delay=None):
         t_mid = tk + 0.5 * Ts
 
         def rhs(t, s, v=v, t_mid=t_mid, y_held=y):
-            f, h, u, fh, hh, dh, ie = s
+            f, h, u, fh, hh, dh, ie = s[:7]
             y = f if delay is None else y_held
-            h_rate = _bouc_wen(cp, h, v)
+            if plant is None:
+                h_rate, x_rate = _bouc_wen(cp, h, v), []
+            else:
+                h_rate, x_rate = plant[1](s[7:], u, v)
             eps = fh - y
             hh_rate = _bouc_wen(cm, hh, v) - K2 * eps
             return [
@@ -97,6 +103,7 @@ def sampled_reference(params, disturbance, z0, Ts, n_samples, delay=None):
                 hh_rate,
                 -K3 * eps,
                 y - _squdel(t)[0],
+                *x_rate,
             ]  # fmt: skip
 
         sol = solve_ivp(rhs, (tk, tk + Ts), z, method="DOP853", rtol=1e-12, atol=1e-12)
