@@ -24,6 +24,8 @@ Two loop modes (SPEC §5), chosen by ``SimSettings.mode``:
     (no clips, no memories) with ``Ts/dt`` RK substeps in between.
 
 State vector $z = (f, h, u, \hat f, \hat h, \hat\delta, \int e)$; units mN, mN-equivalent, V, …
+A plant with internal states (``drive_plants``: plays, creep, a second pole) appends them
+after these seven; its $h' = d_p v - Y'$ comes from them (the default path is unchanged).
 """
 
 from __future__ import annotations
