@@ -232,8 +232,9 @@ def init(params: LoopParams, scenario: Scenario, settings: SimSettings) -> LoopC
     dtype = jnp.result_type(s.f0, s.h0, params.plant.p)
     zero = jnp.zeros((), dtype)
     z = jnp.stack([s.f0, s.h0, zero, s.f_hat0, s.h_hat0, s.delta_hat0, zero]).astype(dtype)
-    if hasattr(params.plant, "force_coefficients"):  # a plant with internal states after the 7
-        z = jnp.concatenate([z, params.plant.force_coefficients().internal_state().astype(dtype)])
+    c = force_coefficients(params.plant)
+    if _n_internal(c):  # a plant with internal states after the seven (drive_plants)
+        z = jnp.concatenate([z, c.internal_state().astype(dtype)])
     return LoopCarry(
         z=z, mem=jnp.zeros(2, dtype), n=jnp.zeros((), jnp.int32),
         nonfinite_step=jnp.full((), -1, jnp.int32),

@@ -179,6 +179,15 @@ class BWDriveCoefficients:
         return self.d_p * v - dY, jnp.stack([dq, ds], axis=-1)
 
 
+def _bw_drive_coefficients(P, tau_out, kc, tau_c, kind) -> BWDriveCoefficients:
+    """The coefficients of a Bouc-Wen drive plant: contact equation with the output pole
+    ``tau_out``, $d_p = k + a/B$ (the classical $d_p = k + A$: $h = A u - q$ as there)."""
+    d_p = P.k + P.a / P.B
+    c = _contact(P.alpha1, tau_out, P.p, P.c_ob, P.k_ob, d_p)
+    return BWDriveCoefficients(**c, d_p=d_p, k=P.k, a=P.a, g=P.g, B=P.B, kc=kc, tau_c=tau_c,
+                               tau1=P.alpha2, x0=P.x0, kind=kind)  # fmt: skip
+
+
 def _bw_drive_create(cls, dtype, x0, **values):
     a = lambda x: jnp.asarray(x, dtype=dtype)  # noqa: E731
     arrays = {k: a(v) for k, v in values.items()}
@@ -211,11 +220,7 @@ class CreepPlantParams:
                                 c_ob=c_ob, k_ob=k_ob, k=k, a=a, g=g, B=B, kc=kc, tau_c=tau_c)  # fmt: skip
 
     def force_coefficients(self) -> BWDriveCoefficients:
-        d_p = self.k + self.a / self.B  # the classical d_p = k + A: h = A u - q as there
-        c = _contact(self.alpha1, self.alpha2, self.p, self.c_ob, self.k_ob, d_p)
-        return BWDriveCoefficients(**c, d_p=d_p, k=self.k, a=self.a, g=self.g, B=self.B,
-                                   kc=self.kc, tau_c=self.tau_c, tau1=self.alpha2, x0=self.x0,
-                                   kind="creep")  # fmt: skip
+        return _bw_drive_coefficients(self, self.alpha2, self.kc, self.tau_c, "creep")
 
 
 @pytree_dataclass
@@ -242,9 +247,5 @@ class TwoPolePlantParams:
                                 tau2=tau2, p=p, c_ob=c_ob, k_ob=k_ob, k=k, a=a, g=g, B=B)  # fmt: skip
 
     def force_coefficients(self) -> BWDriveCoefficients:
-        d_p = self.k + self.a / self.B
-        c = _contact(self.alpha1, self.tau2, self.p, self.c_ob, self.k_ob, d_p)
-        zero = jnp.zeros_like(self.k)
-        return BWDriveCoefficients(**c, d_p=d_p, k=self.k, a=self.a, g=self.g, B=self.B,
-                                   kc=zero, tau_c=jnp.ones_like(self.k), tau1=self.alpha2,
-                                   x0=self.x0, kind="two_pole")  # fmt: skip
+        unused = jnp.ones_like(self.k)  # kc, tau_c: no creep element
+        return _bw_drive_coefficients(self, self.tau2, 0.0 * unused, unused, "two_pole")

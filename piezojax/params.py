@@ -107,6 +107,12 @@ class GeneralizedPlantParams:
     def as_dict(self) -> dict[str, float]:
         return {n: float(getattr(self, n)) for n in (*PHYSICAL_NAMES, "n", "d2")}
 
+    def force_coefficients(self) -> GeneralizedForceCoefficients:
+        """The classical $a_1 \\ldots a_5$, $A$, $B$, $\\Gamma$ of the nine parameters, and
+        ``n``, ``d2``."""
+        c = force_coefficients(PlantParams(**{k: getattr(self, k) for k in PHYSICAL_NAMES}))
+        return GeneralizedForceCoefficients(**vars(c), n=self.n, d2=self.d2)
+
 
 @pytree_dataclass
 class GeneralizedForceCoefficients:
@@ -137,17 +143,10 @@ def force_coefficients(P: PlantParams) -> ForceCoefficients:
     A ``GeneralizedPlantParams`` gives ``GeneralizedForceCoefficients`` (the same $a_i$, and
     its ``n``, ``d2``).
     """
-    if hasattr(
-        P, "force_coefficients"
-    ):  # a plant with its own (drive_plants: PI, creep, two poles)
+    if hasattr(P, "force_coefficients"):  # a plant of its own kind (generalized, drive_plants)
         return P.force_coefficients()
     e2 = P.alpha2 + P.p * P.c_ob
     e1 = P.alpha1 + P.p * P.k_ob
-    if isinstance(P, GeneralizedPlantParams):
-        return GeneralizedForceCoefficients(
-            a1=e1 / e2, a2=P.d_p * P.c_ob / e2, a3=P.d_p * P.k_ob / e2, a4=P.c_ob / e2,
-            a5=P.k_ob / e2, A=P.A, B=P.B, Gamma=P.Gamma, n=P.n, d2=P.d2,
-        )  # fmt: skip
     return ForceCoefficients(
         a1=e1 / e2,
         a2=P.d_p * P.c_ob / e2,

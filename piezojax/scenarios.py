@@ -418,12 +418,21 @@ def draw_batch(seed: int, indices: ArrayLike, dist: ScenarioDistribution, params
                scenario: Scenario, t_end: float) -> Draw:  # fmt: skip
     """Scenarios ``indices`` of ``seed`` as one batched ``Draw`` (leading axis = batch); jitted
     (``dist`` and ``t_end`` static)."""
-    return _draw_batch(seed, jnp.asarray(indices), dist, params, scenario, t_end)
+    return draw_keyed(jax.random.PRNGKey(seed), indices, dist, params, scenario, t_end)
+
+
+def draw_keyed(key: Array, indices: ArrayLike, dist: ScenarioDistribution, params: LoopParams,
+               scenario: Scenario, t_end: float) -> Draw:  # fmt: skip
+    """Scenarios ``indices`` drawn from ``fold_in(key, i)`` as one batched ``Draw``
+    (``draw_batch`` with ``key = PRNGKey(seed)``; a derived key names another stream)."""
+    return _draw_keyed(key, jnp.asarray(indices), dist, params, scenario, t_end)
 
 
 @jax.jit(static_argnames=("dist", "t_end"))
-def _draw_batch(seed, indices, dist, params, scenario, t_end):
-    return jax.vmap(lambda i: draw(scenario_key(seed, i), dist, params, scenario, t_end))(indices)
+def _draw_keyed(key, indices, dist, params, scenario, t_end):
+    return jax.vmap(lambda i: draw(jax.random.fold_in(key, i), dist, params, scenario, t_end))(
+        indices
+    )
 
 
 def measurement_noise(noise_key: Array, std: ArrayLike, n: ArrayLike, dtype=None) -> Array:

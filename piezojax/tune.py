@@ -71,7 +71,7 @@ from jax import Array
 
 from ._pytree import replace
 from .closed_loop import LoopParams, Scenario, SimSettings
-from .scenarios import Draw, ScenarioDistribution, draw
+from .scenarios import Draw, ScenarioDistribution, draw_keyed
 from .sweep import online_metrics
 
 #: Every tunable gain, in the order the map computes them (later bounds depend on earlier gains).
@@ -313,12 +313,7 @@ def draw_set(spec: TuneSpec, name: str, params: LoopParams, scenario: Scenario,
     """The fixed ``name`` set ("train", "validation", "test") as one batched ``Draw``."""
     key = jax.random.fold_in(jax.random.PRNGKey(spec.seed), SET_TAGS[name])
     idx = jnp.arange(spec.set_size(name))
-    return _draw_set(key, idx, spec.distribution, params, scenario, t_end)
-
-
-@jax.jit(static_argnames=("dist", "t_end"))
-def _draw_set(key, idx, dist, params, scenario, t_end):
-    return jax.vmap(lambda i: draw(jax.random.fold_in(key, i), dist, params, scenario, t_end))(idx)
+    return draw_keyed(key, idx, spec.distribution, params, scenario, t_end)
 
 
 def _take(tree, idx):
@@ -438,19 +433,17 @@ class Tuner:
 
     def evaluate(self, z, draws: Draw) -> dict[str, np.ndarray]:
         """Per-scenario metrics (``REPORTED``) of gains ``z`` on ``draws``, in chunks."""
-        out = []
-        n, C = _size(draws), self.spec.chunk
-        for s in range(0, n, C):
-            m = self._evaluate(jnp.asarray(z), _take(draws, slice(s, s + C)))
-            out.append({k: np.asarray(m[k]) for k in (*REPORTED, "soft_max_ratio")})
-        return {k: np.concatenate([o[k] for o in out]) for k in out[0]}
+        return self._chunked(self._evaluate, z, draws)
 
     def evaluate_many(self, zs, draws: Draw) -> dict[str, np.ndarray]:
         """``evaluate`` for a batch of gain vectors ``zs`` (shape ``(k, dim)``): arrays ``(k, n)``."""
+        return self._chunked(self._evaluate_many, zs, draws)
+
+    def _chunked(self, fn, z, draws: Draw) -> dict[str, np.ndarray]:
         out = []
         n, C = _size(draws), self.spec.chunk
         for s in range(0, n, C):
-            m = self._evaluate_many(jnp.asarray(zs), _take(draws, slice(s, s + C)))
+            m = fn(jnp.asarray(z), _take(draws, slice(s, s + C)))
             out.append({k: np.asarray(m[k]) for k in (*REPORTED, "soft_max_ratio")})
         return {k: np.concatenate([o[k] for o in out], axis=-1) for k in out[0]}
 
@@ -559,10 +552,11 @@ def tune(spec: TuneSpec, params: LoopParams, scenario: Scenario, settings: SimSe
     n_train = spec.n_train
     hist = dict(iteration=[], train=[], nonfinite=[], validation_iteration=[], validation=[],
                 validation_nonfinite=[], simulations=[], z=[np.asarray(z0)])  # fmt: skip
-    best_val, best_val_c = z, tuner.cost(before["validation"], norm)[0]
+    best_val_c, nb0 = tuner.cost(before["validation"], norm)
+    best_val = z
     hist["validation_iteration"].append(0)
     hist["validation"].append(best_val_c)
-    hist["validation_nonfinite"].append(tuner.cost(before["validation"], norm)[1])
+    hist["validation_nonfinite"].append(nb0)
     order, pos, sims = rng.permutation(n_train), 0, 0
     bar = _progress(spec.iterations, f"tune {settings.t_end:g} s x {spec.batch}", progress)
     for it in range(1, spec.iterations + 1):

@@ -18,7 +18,7 @@ from piezojax.closed_loop import simulate
 from piezojax.config import ConfigError, load_config
 from piezojax.controllers import check_controller
 from piezojax.metrics import trajectory_metrics
-from piezojax.observer import check_observer, error_eigenvalues, solve_S
+from piezojax.observer import check_observer, error_eigenvalues
 from piezojax.scenarios import noise_sequence
 from piezojax.tune import (
     ORDER,
@@ -113,11 +113,8 @@ def assert_feasible(params, e0_max):
     check_controller(params.controller)
     c = params.controller
     assert float(c.l) > e0_max and float(c.M1) > float(c.L1) and float(c.M2) > float(c.L2)
-    assert np.all(np.linalg.eigvalsh(np.asarray(solve_S(params.observer))) > 0) or (
-        # S is numerically ill-conditioned near the boundary: the exact criterion instead
-        float(c.l) > 0
-        and float(params.observer.k_o * params.observer.l_o) < float(params.observer.theta**3)
-    )
+    # S > 0 is check_observer's exact criterion l_o < theta^3/k_o (its warning is an error
+    # here); the 9x9 solve for S is too ill-conditioned at the boundary to test eigenvalues
     assert np.all(error_eigenvalues(params.observer).real < 0)
 
 
