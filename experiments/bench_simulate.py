@@ -22,24 +22,41 @@ grid are hoisted once. Measured in one run on this machine:
 Scenario-steps per second = batch × steps / wall time (best of ``--repeats``); it does not depend
 on the horizon, so the slow baselines run shorter horizons (stated in the table).
 
-Usage: ``python experiments/bench_simulate.py --out DIR [--quick]``; writes
+Usage: ``python experiments/bench_simulate.py --out DIR [--quick] [--vector-width 512]``; writes
 ``DIR/bench_simulate.json`` and prints a markdown table.
 """
 
 from __future__ import annotations
 
 import os
+import sys
 
-os.environ["XLA_FLAGS"] = (
-    os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2"
-).strip()
+
+def _xla_flags(argv) -> str:
+    """The user's XLA_FLAGS plus two CPU devices and, with ``--vector-width 512`` on the command
+    line, ``--xla_cpu_prefer_vector_width=512`` (XLA:CPU prefers 256-bit vectors by default).
+    Read before JAX is imported, so it applies to the whole run."""
+    flags = os.environ.get("XLA_FLAGS", "")
+    extra = ["--xla_force_host_platform_device_count=2"]
+    if "--vector-width" in argv:
+        i = argv.index("--vector-width")
+        width = argv[i + 1] if i + 1 < len(argv) else ""
+        if width not in ("256", "512"):
+            raise SystemExit(f"--vector-width must be 256 or 512, got {width!r}")
+        extra.append(f"--xla_cpu_prefer_vector_width={width}")
+    for flag in extra:
+        if flag.split("=")[0] not in flags:
+            flags += " " + flag
+    return flags.strip()
+
+
+os.environ["XLA_FLAGS"] = _xla_flags(sys.argv)
 
 import argparse  # noqa: E402
 import dataclasses  # noqa: E402
 import datetime  # noqa: E402
 import pathlib  # noqa: E402
 import platform  # noqa: E402
-import sys  # noqa: E402
 import time  # noqa: E402
 
 import jax  # noqa: E402
@@ -261,6 +278,8 @@ def main(argv=None):
     ap.add_argument("--out", required=True, help="output directory")
     ap.add_argument("--quick", action="store_true", help="small batches, short horizons (smoke)")
     ap.add_argument("--repeats", type=int, default=None)
+    ap.add_argument("--vector-width", choices=("256", "512"), default=None,
+                    help="XLA:CPU's preferred SIMD width for the whole run (default: XLA's, 256)")  # fmt: skip
     args = ap.parse_args(argv)
     jax.config.update("jax_enable_x64", True)
     out_dir = pathlib.Path(args.out)

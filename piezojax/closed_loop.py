@@ -275,23 +275,30 @@ def _signals(z, v, h_dot, h_hat_dot, w, aux):
     )  # fmt: skip
 
 
-def _materialize(pred: Array, x, linear_barrier: bool = True):
+def _materialize(pred: Array, x, primal: bool = True, tangent: bool = True):
     """``x`` unchanged, behind a ``lax.cond`` that XLA cannot fuse through (performance only).
 
     XLA:CPU fuses a whole Dormand-Prince step into elementwise loops that recompute every shared
     subexpression once per consumer: the control law (two tanh, two divides) once per state
-    component, and each stage once per later stage. Passing the law's output and each stage's
-    derivative through a conditional on an always-true, run-time ``pred`` (the step counter, not
-    batched under ``vmap``) makes them materialize once; the values are untouched.
+    component, and each stage once per later stage. Passing a value through a conditional on an
+    always-true, run-time ``pred`` (the step counter, not batched under ``vmap``) makes it
+    materialize once; the values are untouched.
 
-    With ``linear_barrier=False`` the tangent bypasses the conditional (a custom JVP): the
-    linearised program then has no per-step conditionals, which is cheaper when the forward pass
-    is recomputed under ``jax.checkpoint`` (grad/forward ≈ 3.6 instead of 5.5 at batch 1) but
-    much dearer without it (XLA fuses the tangent program into one loop that recomputes).
+    ``primal`` puts the barrier in the forward program, ``tangent`` in the linearised (and so
+    the transposed, reverse-mode) program; a custom JVP separates the two. Where each goes in
+    the paper step (``_paper_step``) was measured with ``experiments/bench_simulate.py``: the
+    control law's output v in both; each stage's derivative in the forward, and in the tangent
+    only without ``jax.checkpoint``; each stage's state in the tangent only, which keeps the
+    reverse pass from recomputing the stage combinations per cotangent (value_and_grad at batch
+    64 with checkpoint: 2.4x faster than without that barrier).
     """
-    if linear_barrier:
+    if primal and tangent:
         return _cond_identity(x, pred)
-    return _identity_plain_tangent(x, pred)
+    if primal:
+        return _identity_plain_tangent(x, pred)
+    if tangent:
+        return _identity_barred_tangent(x, pred)
+    return x
 
 
 def _cond_identity(x, pred):
@@ -307,6 +314,17 @@ def _identity_plain_tangent(x, pred):
 def _identity_plain_tangent_jvp(primals, tangents):
     (x, pred), (dx, _) = primals, tangents
     return _cond_identity(x, pred), dx
+
+
+@jax.custom_jvp
+def _identity_barred_tangent(x, pred):
+    return x
+
+
+@_identity_barred_tangent.defjvp
+def _identity_barred_tangent_jvp(primals, tangents):
+    (x, pred), (dx, _) = primals, tangents
+    return x, _cond_identity(dx, pred)
 
 
 def _measurement(carry: LoopCarry, delay, settings: SimSettings):
@@ -347,7 +365,7 @@ def _paper_step(m: LoopModel, carry: LoopCarry, w: dict, noise, settings: SimSet
     lim = settings.clip
     K = m.K
     pred = carry.n >= 0
-    barrier = not settings.checkpoint  # see _materialize
+    dz_tangent = not settings.checkpoint  # see _materialize
     # The published wiring feeds the controller's "u" input from m_h (SPEC §3).
     u_in = (lambda u: u) if settings.wiring == "voltage" else (lambda u: m_h)
 
@@ -356,6 +374,7 @@ def _paper_step(m: LoopModel, carry: LoopCarry, w: dict, noise, settings: SimSet
     n_x = _n_internal(m.plant)
 
     def field(z, wi):
+        z = _materialize(pred, z, primal=False)
         f, h, u, fh, hh, dh, ie = z[:7]
         x = z[7] if n_x else None
         y = _sense(f, held, noise)
@@ -368,7 +387,7 @@ def _paper_step(m: LoopModel, carry: LoopCarry, w: dict, noise, settings: SimSet
         v, aux = control_law(
             m.gains, m.model, e=e, f=fb, u=u_in(u), f_ref_rate=wi["f_ref_rate"], int_e=ie, **est
         )
-        v = _materialize(pred, v, barrier)
+        v = _materialize(pred, v)
         h_dot, x_dot = _plant_h_rate(m.plant, h, u, v, x)
         f_dot = force_rate(m.plant, f, u, v, m_h, h, wi["delta"])
         eps = fh - y
@@ -376,7 +395,7 @@ def _paper_step(m: LoopModel, carry: LoopCarry, w: dict, noise, settings: SimSet
         fh_dot = nonsmooth.clip(force_rate(m.model, fh, u, v, m_hh, hh, dh) - K[0] * eps, lim)
         dh_dot = -K[2] * eps
         dz = (f_dot, h_dot, v, fh_dot, hh_dot, dh_dot, y - wi["f_ref"])
-        dz = _materialize(pred, dz + ((x_dot,) if n_x else ()), barrier)
+        dz = _materialize(pred, dz + ((x_dot,) if n_x else ()), tangent=dz_tangent)
         return dz, _signals(z, v, h_dot, hh_dot, wi, aux)
 
     w0 = jax.tree.map(lambda a: a[0], w)

@@ -88,3 +88,21 @@ def test_sampled_mode_gradient_finite_and_matches_fd():
     # measured: 1e-9 ... 1e-8 relative, but 3e-6 for Gamma (h crosses 0 inside intervals, and
     # where it does moves with Gamma: FD straddles those kinks); bound 1e-5
     np.testing.assert_array_less(np.abs(grad - fd), 1e-5 * np.abs(fd) + 10 * noise)
+
+
+def test_fusion_barriers_are_identities_in_value_jvp_and_vjp():
+    """``closed_loop._materialize`` (performance only) must not change a value or a derivative
+    in any of its four placements, batched or not."""
+    from piezojax.closed_loop import _materialize
+
+    pred = jnp.asarray(True)
+    f = lambda x: jnp.tanh(x) * x  # noqa: E731
+    x = jnp.linspace(-2.0, 2.0, 5)
+    for primal in (False, True):
+        for tangent in (False, True):
+            g = lambda y, p=primal, t=tangent: f(_materialize(pred, (y,), p, t)[0])  # noqa: E731
+            np.testing.assert_array_equal(g(x), f(x))
+            np.testing.assert_array_equal(jax.jvp(g, (x,), (x,))[1], jax.jvp(f, (x,), (x,))[1])
+            total = lambda y, g=g: g(y).sum()  # noqa: E731
+            np.testing.assert_array_equal(jax.grad(total)(x), jax.grad(lambda y: f(y).sum())(x))
+            np.testing.assert_array_equal(jax.vmap(jax.grad(g))(x), jax.vmap(jax.grad(f))(x))
