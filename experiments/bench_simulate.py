@@ -7,7 +7,9 @@ keeping the nominal model; the reference and disturbance are shared, so their va
 grid are hoisted once. Measured in one run on this machine:
 
 - piezojax, ``jit(vmap(simulate))`` returning only metrics (ISE, IAE, max|e|, u range; the loop
-  saves only e and u), float64 and float32, on 1 CPU device and sharded over 2 forced CPU devices
+  saves only e and u), float64 and float32, and in float64 also ``vmap(sweep.online_metrics)``
+  (the metrics accumulated in the scan's carry, as ``piezojax sweep`` runs; rows "online"),
+  on 1 CPU device and sharded over 2 forced CPU devices
   (``XLA_FLAGS=--xla_force_host_platform_device_count=2`` is set before JAX is imported; the
   1-device rows commit the batch to one device, the 2-device rows shard it with a ``Mesh`` and
   ``NamedSharding`` over the batch axis);
@@ -71,9 +73,12 @@ import numpy_reference as npref  # noqa: E402
 import piezojax as pj  # noqa: E402
 from piezojax.io import write_json  # noqa: E402
 from piezojax.params import TABLE_I  # noqa: E402
+from piezojax.sweep import online_metrics  # noqa: E402
 
 PERTURBED = ("d_p", "p", "k_ob", "A", "B", "Gamma")
 BLF_GAINS = ("l", "k1", "k2", "L1", "M1", "L2", "M2")
+METRIC_KEYS = ("ise", "iae", "max_abs_e", "u_min", "u_max", "barrier_held", "finite")
+PATHS = {"trajectory": "simulate + trajectory_metrics", "online": "sweep.online_metrics"}
 
 
 def perturbed_plants(batch: int, seed: int = 0, spread: float = 0.1) -> dict[str, np.ndarray]:
@@ -110,6 +115,7 @@ class JaxBench:
         self.gains = pj.ControllerGains.create(dtype=dtype)
         self.observer = pj.ObserverGains.create(dtype=dtype)
         self.run = jax.jit(self._run)
+        self.run_online = jax.jit(self._run_online)
 
     def params(self, plant, gains=None):
         return pj.LoopParams.create(
@@ -119,11 +125,20 @@ class JaxBench:
     def _metrics(self, plant, gains=None):
         traj = pj.simulate(self.params(plant, gains), self.scenario, self.settings, check=False)
         m = pj.trajectory_metrics(traj, self.gains.l)
-        keys = ("ise", "iae", "max_abs_e", "u_min", "u_max", "barrier_held", "finite")
-        return {k: m[k] for k in keys}
+        return {k: m[k] for k in METRIC_KEYS}
 
     def _run(self, plant):
         return jax.vmap(self._metrics)(plant)
+
+    def _run_online(self, plant):
+        """The same metrics accumulated in the scan's carry (``sweep.online_metrics``, the path
+        ``piezojax sweep`` runs), no trajectory stored."""
+
+        def one(p):
+            m = online_metrics(self.params(p), self.scenario, self.settings)
+            return {k: m[k] for k in METRIC_KEYS}
+
+        return jax.vmap(one)(plant)
 
     def plant(self, physical: dict[str, np.ndarray], device=None, sharding=None):
         leaves = {k: jnp.asarray(v, dtype=self.dtype) for k, v in physical.items()}
@@ -146,20 +161,24 @@ def bench_jax(t_end, batches, repeats, rows, log):
         name = jnp.dtype(dtype).name
         for B in batches:
             phys = perturbed_plants(B)
-            variants = [("1 device", 1, dict(device=devices[0]))]
+            places = [("1 device", 1, dict(device=devices[0]))]
             if mesh is not None and B % 2 == 0:
                 sh = NamedSharding(mesh, PartitionSpec("batch"))
-                variants.append(("2 devices (sharded)", 2, dict(sharding=sh)))
-            for label, ndev, where in variants:
+                places.append(("2 devices (sharded)", 2, dict(sharding=sh)))
+            paths = ("trajectory", "online") if name == "float64" else ("trajectory",)
+            variants = [(lab if path == "trajectory" else f"{lab}, online metrics", ndev, where,
+                         path) for path in paths for lab, ndev, where in places]  # fmt: skip
+            for label, ndev, where, path in variants:
                 plant = bench.plant(phys, **where)
+                fn = bench.run if path == "trajectory" else bench.run_online
                 t0 = time.perf_counter()
-                compiled = bench.run.lower(plant).compile()
+                compiled = fn.lower(plant).compile()
                 t_compile = time.perf_counter() - t0
                 out = jax.block_until_ready(compiled(plant))
                 dt = best_time(lambda c=compiled, p=plant: c(p), repeats)
                 steps = B * bench.settings.n_steps
-                row = dict(impl="piezojax", variant=label, dtype=name, devices=ndev, batch=B,
-                           t_end=t_end, seconds=dt, steps_per_s=steps / dt,
+                row = dict(impl="piezojax", variant=label, path=PATHS[path], dtype=name,
+                           devices=ndev, batch=B, t_end=t_end, seconds=dt, steps_per_s=steps / dt,
                            compile_s=t_compile,
                            finite=int(np.sum(np.asarray(out["finite"]))),
                            barrier_held=int(np.sum(np.asarray(out["barrier_held"]))),
@@ -167,7 +186,7 @@ def bench_jax(t_end, batches, repeats, rows, log):
                 rows.append(row)
                 log(f"  piezojax {name} {label} B={B}: {steps / dt:.3e} steps/s "
                     f"(compile {t_compile:.2f} s)")  # fmt: skip
-                if ndev == 1 and name == "float64":
+                if ndev == 1 and name == "float64" and path == "trajectory":
                     compile_info[f"batch_{B}"] = t_compile
     return compile_info
 
@@ -303,18 +322,20 @@ def main(argv=None):
     log("solve_ivp ...")
     bench_scipy(t_ivp, rows, traj_ref, log)
 
-    def rate(impl, B, dtype="float64", devices=1):
+    def rate(impl, B, dtype="float64", devices=1, path=PATHS["trajectory"]):
         for r in rows:
-            if (r["impl"], r["batch"], r["dtype"], r["devices"]) == (impl, B, dtype, devices):
+            key = (r["impl"], r["batch"], r["dtype"], r["devices"], r.get("path", path))
+            if key == (impl, B, dtype, devices, path):
                 return r["steps_per_s"]
         return None
 
     ref_b = 1024 if 1024 in batches else batches[-1]
     speedup = {}
     for dev in (1, 2):
-        j, n = rate("piezojax", ref_b, devices=dev), rate("numpy", ref_b)
-        if j and n:
-            speedup[f"{dev}_device"] = j / n
+        for tag, path in (("", PATHS["trajectory"]), ("_online", PATHS["online"])):
+            j, n = rate("piezojax", ref_b, devices=dev, path=path), rate("numpy", ref_b)
+            if j and n:
+                speedup[f"{dev}_device{tag}"] = j / n
     targets = dict(
         batch=ref_b,
         speedup_vs_numpy=speedup,
