@@ -516,7 +516,11 @@ def _simulate(params: LoopParams, scenario: Scenario, settings: SimSettings, noi
         return step(model, c, inp, settings)
 
     if settings.checkpoint:
-        body = jax.checkpoint(body)
+        # Inside a scan, CSE cannot merge the recomputation away, so JAX's barrier against it
+        # is optional (jax.checkpoint docs). Measured (bench_simulate, value_and_grad at batch
+        # 1, 10 s): without it the paper loop's gradient is about 17 % cheaper, the sampled loop's
+        # about 50 % dearer, so it is dropped for the paper mode only.
+        body = jax.checkpoint(body, prevent_cse=settings.mode != "paper")
     if settings.hoist:
         grid = stage_inputs(scenario, steps, settings, dtype)
         xs = (steps, noise, grid)
