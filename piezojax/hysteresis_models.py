@@ -69,7 +69,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .bouc_wen import abs_power_m1
-from .id_models import DISPLACEMENT_SPECS
+from .id_models import DISPLACEMENT_IO, DISPLACEMENT_SPECS, LOOP_FORM_STATES
 from .identify import Model, ParamSpec
 
 inf = math.inf
@@ -83,8 +83,7 @@ PI_OPERATORS = 12
 def _displacement_model(**fields) -> Model:
     """A ``Model`` from voltage [V] to displacement [µm], the input linear between samples (the
     measured actuator's record): every model of this module."""
-    return Model(input_name="voltage", output_name="displacement", input_unit="V",
-                 output_unit="um", input_sampling="linear", **fields)  # fmt: skip
+    return Model(**DISPLACEMENT_IO, **fields)
 
 
 def _scalar(x) -> float:
@@ -141,11 +140,8 @@ def gbw_physical(p: Mapping[str, float], u0: float = 0.0) -> dict[str, float]:
 DISPLACEMENT_GBW = _displacement_model(
     name="displacement_gbw",
     param_names=(*_BW_NAMES, "n"),
-    initial_names=("rho0", "q0"),
-    state_names=("rho", "q"),
     vector_field=_gbw_field,
-    initial_state=lambda p: (p["rho0"], p["q0"]),
-    output=lambda p, x: x[0] + p["offset"],
+    **LOOP_FORM_STATES,
     defaults=(*_BW_SPECS, ParamSpec("n", 1.0, 0.25, 4.0)),
     gauge=_BW_GAUGE + "; exponent n with s = (u - (B/a) q)/U, U = 100 V fixed: a = B_n A^n "
     "U^(n-1), g = Gamma_n A^n U^(n-1), B = a/A (h in um fixes the scale: no gauge in n)",
@@ -172,11 +168,8 @@ def asym_physical(p: Mapping[str, float], u0: float = 0.0) -> dict[str, float]:
 DISPLACEMENT_ASYM = _displacement_model(
     name="displacement_asym",
     param_names=(*_BW_NAMES, "k2"),
-    initial_names=("rho0", "q0"),
-    state_names=("rho", "q"),
     vector_field=_asym_field,
-    initial_state=lambda p: (p["rho0"], p["q0"]),
-    output=lambda p, x: x[0] + p["offset"],
+    **LOOP_FORM_STATES,
     defaults=(*_BW_SPECS, ParamSpec("k2", 0.0, -inf, inf, scale=1e-5)),
     gauge=_BW_GAUGE + "; k2 [um/V^2] multiplies u^2 in the actuator equation (no gauge)",
     physical=asym_physical,

@@ -173,19 +173,24 @@ DISPLACEMENT_SPECS = (
     ParamSpec("q0", 0.0, -inf, inf, fixed=True, scale=1.0),
 )
 
-DISPLACEMENT = Model(
-    name="displacement",
-    param_names=("alpha1", "alpha2", "k", "a", "g", "B", "offset", "rho0", "q0"),
+#: The ``Model`` fields of every voltage [V] to displacement [µm] model (the measured actuator's
+#: record, the input linear between samples), and the states of the loop-form Bouc-Wen ones:
+#: (ρ, q) from (ρ0, q0), output ρ + offset. Shared with ``hysteresis_models``.
+DISPLACEMENT_IO = dict(input_name="voltage", output_name="displacement", input_unit="V",
+                       output_unit="um", input_sampling="linear")  # fmt: skip
+LOOP_FORM_STATES = dict(
     initial_names=("rho0", "q0"),
     state_names=("rho", "q"),
-    vector_field=_displacement_field,
     initial_state=lambda p: (p["rho0"], p["q0"]),
     output=lambda p, x: x[0] + p["offset"],
-    input_name="voltage",
-    output_name="displacement",
-    input_unit="V",
-    output_unit="um",
-    input_sampling="linear",
+)
+
+DISPLACEMENT = Model(
+    name="displacement",
+    param_names=tuple(s.name for s in DISPLACEMENT_SPECS),
+    vector_field=_displacement_field,
+    **LOOP_FORM_STATES,
+    **DISPLACEMENT_IO,
     defaults=DISPLACEMENT_SPECS,
     gauge=(
         "alpha1 = 1 (scale of the actuator equation) and unit coefficient of h (h in um), in "
