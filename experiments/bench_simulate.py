@@ -19,7 +19,8 @@ grid are hoisted once. Measured in one run on this machine:
   by step (one solve per 1 ms step with the memories held);
 - piezojax's first-call compile time and the cost of ``jax.grad`` of the ISE with respect to the
   controller gains (k1, k2) relative to one forward simulation (batch 1, and batch 64 with a
-  summed loss).
+  summed loss), for the default reverse pass (each step rematerialised), stored residuals
+  (``remat_step=False``) and checkpointed blocks (``checkpoint=True``).
 
 Scenario-steps per second = batch × steps / wall time (best of ``--repeats``); it does not depend
 on the horizon, so the slow baselines run shorter horizons (stated in the table).
@@ -105,9 +106,9 @@ def best_time(fn, repeats: int) -> float:
 class JaxBench:
     """The jitted batched simulation for one dtype: ``run(plant) -> metrics`` per scenario."""
 
-    def __init__(self, t_end: float, dtype, checkpoint: bool = False):
+    def __init__(self, t_end: float, dtype, **settings):
         self.dtype = dtype
-        self.settings = pj.SimSettings(t_end=t_end, save=("t", "e", "u"), checkpoint=checkpoint)
+        self.settings = pj.SimSettings(t_end=t_end, save=("t", "e", "u"), **settings)
         self.model = pj.parameter_set(1, dtype=dtype)
         self.scenario = pj.Scenario.create(
             pj.Squdel.create(dtype=dtype), pj.PaperDisturbance.create(1.0, dtype=dtype), dtype=dtype
@@ -205,13 +206,21 @@ def bench_first_call(t_end, log):
     return dict(first_call_s=first, steady_s=steady, t_end=t_end, save="all signals")
 
 
+GRAD_VARIANTS = {  # label: SimSettings keywords of the reverse pass
+    "default": {},  # each step rematerialised (remat_step=True)
+    "stored residuals": dict(remat_step=False),
+    "checkpoint": dict(checkpoint=True),  # + blocks of sqrt(N) steps
+}
+
+
 def bench_grad(t_end, batches, repeats, log):
     """Cost of value_and_grad of the (summed) ISE w.r.t. (k1, k2) relative to the forward ISE,
-    without and with ``SimSettings.checkpoint`` (the forward is the same plain simulation)."""
+    for each reverse-mode variant of ``GRAD_VARIANTS`` (the forward is the same plain
+    simulation)."""
     out = []
     fwd = jax.jit(JaxBench(t_end, jnp.float64).ise_loss)
-    for B, checkpoint in [(B, c) for c in (False, True) for B in batches]:
-        bench = JaxBench(t_end, jnp.float64, checkpoint=checkpoint)
+    for B, variant in [(B, v) for v in GRAD_VARIANTS for B in batches]:
+        bench = JaxBench(t_end, jnp.float64, **GRAD_VARIANTS[variant])
         k12 = jnp.array([120.0, 100.0])
         vg = jax.jit(jax.value_and_grad(bench.ise_loss, argnums=1))
         plant = bench.plant(perturbed_plants(B), device=jax.devices()[0])
@@ -222,10 +231,10 @@ def bench_grad(t_end, batches, repeats, log):
         eps = 1e-4 * np.asarray(k12)
         fd = [(float(fwd(plant, k12.at[i].add(eps[i]))) - float(fwd(plant, k12.at[i].add(-eps[i]))))
               / (2 * eps[i]) for i in range(2)]  # fmt: skip
-        out.append(dict(batch=B, checkpoint=checkpoint, t_end=t_end, forward_s=t_f, value_and_grad_s=t_g,
-                        ratio=t_g / t_f, loss=float(value), grad=np.asarray(grad).tolist(),
-                        grad_fd=fd))  # fmt: skip
-        log(f"  grad B={B} checkpoint={checkpoint}: forward {t_f * 1e3:.1f} ms, value_and_grad {t_g * 1e3:.1f} ms, "
+        out.append(dict(batch=B, variant=variant, settings=GRAD_VARIANTS[variant], t_end=t_end,
+                        forward_s=t_f, value_and_grad_s=t_g, ratio=t_g / t_f, loss=float(value),
+                        grad=np.asarray(grad).tolist(), grad_fd=fd))  # fmt: skip
+        log(f"  grad B={B} {variant}: forward {t_f * 1e3:.1f} ms, value_and_grad {t_g * 1e3:.1f} ms, "
             f"ratio {t_g / t_f:.2f}; grad {np.asarray(grad)} vs central FD {np.asarray(fd)}")  # fmt: skip
     return out
 
@@ -340,10 +349,8 @@ def main(argv=None):
         batch=ref_b,
         speedup_vs_numpy=speedup,
         speedup_target_10x_met={k: v >= 10 for k, v in speedup.items()},
-        grad_ratio={f"batch_{g['batch']}_checkpoint_{g['checkpoint']}": g["ratio"] for g in grads},
-        grad_target_4x_met={
-            f"batch_{g['batch']}_checkpoint_{g['checkpoint']}": g["ratio"] <= 4 for g in grads
-        },
+        grad_ratio={f"batch_{g['batch']}_{g['variant']}": g["ratio"] for g in grads},
+        grad_target_4x_met={f"batch_{g['batch']}_{g['variant']}": g["ratio"] <= 4 for g in grads},
     )
     result = dict(
         machine=dict(
@@ -364,7 +371,7 @@ def main(argv=None):
     log(f"\nspeed-up over NumPy at batch {ref_b}: "
         + ", ".join(f"{k}: {v:.1f}x" for k, v in speedup.items()))  # fmt: skip
     log("grad/forward cost: " + ", ".join(
-        f"batch {g['batch']} (checkpoint {g['checkpoint']}): {g['ratio']:.2f}" for g in grads))  # fmt: skip
+        f"batch {g['batch']} ({g['variant']}): {g['ratio']:.2f}" for g in grads))  # fmt: skip
     log(f"compile (batch 1, float64): {compile_info.get('batch_1', float('nan')):.2f} s; "
         f"first simulate call {first['first_call_s']:.2f} s")  # fmt: skip
     log(f"wrote {out_dir / 'bench_simulate.json'} in {time.perf_counter() - t_start:.0f} s")

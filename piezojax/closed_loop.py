@@ -31,6 +31,7 @@ after these seven; its $h' = d_p v - Y'$ comes from them (the default path is un
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 
 import jax
@@ -60,12 +61,16 @@ WIRINGS = ("published", "voltage")
 
 @dataclasses.dataclass(frozen=True)
 class SimSettings:
-    """Static settings of a simulation (hashable: part of the ``jit`` cache key).
+    r"""Static settings of a simulation (hashable: part of the ``jit`` cache key).
 
     ``t_end`` [s], ``dt`` [s] integration step, ``mode`` "paper" | "sampled", ``method`` "dopri5"
     | "rk4", ``Ts`` [s] controller period of the sampled mode (a multiple of ``dt``; default
-    ``dt``), ``clip`` the published ±100 rate limit (paper mode), ``checkpoint`` wraps the step in
-    ``jax.checkpoint`` (less memory for long-horizon gradients), ``hoist`` evaluates the signals on
+    ``dt``), ``clip`` the published ±100 rate limit (paper mode), ``remat_step`` (default) makes
+    reverse mode recompute each step from its start state instead of storing the step's
+    intermediate values (``jax.checkpoint`` around ``step``: on XLA:CPU the gradient is about 1.7x
+    cheaper so; ``False`` stores them), ``checkpoint`` (opt-in, for long horizons) also
+    checkpoints blocks of about $\sqrt N$ steps in ``simulate``, so that reverse mode stores
+    $O(\sqrt N)$ loop states instead of $N$ (one more forward pass), ``hoist`` evaluates the signals on
     the whole grid before the scan (faster; ``False`` evaluates them inside the step, which keeps
     memory flat for large batches of distinct signals), ``save`` names the returned signals
     (``None`` = all of ``SIGNAL_NAMES``), ``wiring`` (paper mode only) "published" feeds the
@@ -83,6 +88,7 @@ class SimSettings:
     Ts: float | None = None
     clip: float = 100.0
     checkpoint: bool = False
+    remat_step: bool = True
     hoist: bool = True
     save: tuple[str, ...] | None = None
     wiring: str = "published"
@@ -288,7 +294,7 @@ def _materialize(pred: Array, x, primal: bool = True, tangent: bool = True):
     the transposed, reverse-mode) program; a custom JVP separates the two. Where each goes in
     the paper step (``_paper_step``) was measured with ``experiments/bench_simulate.py``: the
     control law's output v in both; each stage's derivative in the forward, and in the tangent
-    only without ``jax.checkpoint``; each stage's state in the tangent only, which keeps the
+    only without ``remat_step``; each stage's state in the tangent only, which keeps the
     reverse pass from recomputing the stage combinations per cotangent (value_and_grad at batch
     64 with checkpoint: 2.4x faster than without that barrier).
     """
@@ -365,7 +371,7 @@ def _paper_step(m: LoopModel, carry: LoopCarry, w: dict, noise, settings: SimSet
     lim = settings.clip
     K = m.K
     pred = carry.n >= 0
-    dz_tangent = not settings.checkpoint  # see _materialize
+    dz_tangent = not settings.remat_step  # see _materialize
     # The published wiring feeds the controller's "u" input from m_h (SPEC §3).
     u_in = (lambda u: u) if settings.wiring == "voltage" else (lambda u: m_h)
 
@@ -465,8 +471,23 @@ def step(
     controller see $y = f(t_n - dT) + \text{noise}$ held over the whole step (every RK stage
     and substep); d = 0 is the undelayed loop ($y = f$ + noise at every stage). After the step
     the buffer shifts in the true $f(t_n)$. A step whose new state is not finite is not taken:
-    the state freezes and ``nonfinite_step`` records it.
+    the state freezes and ``nonfinite_step`` records it. With ``settings.remat_step`` reverse mode
+    stores only the step's arguments and recomputes the rest (``SimSettings``).
     """
+    if settings.remat_step:
+        # Inside a scan, CSE cannot merge the recomputation away, so JAX's barrier against it is
+        # optional (jax.checkpoint docs). Measured (bench_simulate, value_and_grad at batch 1,
+        # 10 s): without it the paper loop's gradient is about 17 % cheaper, the sampled loop's
+        # about 50 % dearer, so it is dropped for the paper mode only.
+        run = jax.checkpoint(functools.partial(_step, settings=settings),
+                             prevent_cse=settings.mode != "paper")  # fmt: skip
+        return run(model, carry, inputs)
+    return _step(model, carry, inputs, settings)
+
+
+def _step(model: LoopModel, carry: LoopCarry, inputs: dict, settings: SimSettings):
+    """``step`` without its checkpoint (``settings.remat_step`` still places the paper step's
+    tangent barriers)."""
     noise = inputs["noise"]
     w = {k: v for k, v in inputs.items() if k not in ("noise", "delay")}
     delay = inputs.get("delay", jnp.zeros((), jnp.int32))
@@ -515,12 +536,6 @@ def _simulate(params: LoopParams, scenario: Scenario, settings: SimSettings, noi
             inp["delay"] = jnp.zeros((), jnp.int32) if delay is None else delay
         return step(model, c, inp, settings)
 
-    if settings.checkpoint:
-        # Inside a scan, CSE cannot merge the recomputation away, so JAX's barrier against it
-        # is optional (jax.checkpoint docs). Measured (bench_simulate, value_and_grad at batch
-        # 1, 10 s): without it the paper loop's gradient is about 17 % cheaper, the sampled loop's
-        # about 50 % dearer, so it is dropped for the paper mode only.
-        body = jax.checkpoint(body, prevent_cse=settings.mode != "paper")
     if settings.hoist:
         grid = stage_inputs(scenario, steps, settings, dtype)
         xs = (steps, noise, grid)
@@ -528,11 +543,40 @@ def _simulate(params: LoopParams, scenario: Scenario, settings: SimSettings, noi
         xs = (steps, noise, None)
     head = jax.tree.map(lambda a: a[:N], xs)
     tail = jax.tree.map(lambda a: a[N], xs)
-    carry, out = jax.lax.scan(body, carry, head)
+    if settings.checkpoint:
+        carry, out = _checkpointed_scan(body, carry, head, N)
+    else:
+        carry, out = jax.lax.scan(body, carry, head)
     # The last sample (t = t_end): evaluate the step's outputs from the final state.
     _, last = body(carry, tail)
     signals = jax.tree.map(lambda a, b: jnp.concatenate([a, b[None]]), out, last)
     return Trajectory(signals=signals, nonfinite_step=carry.nonfinite_step)
+
+
+def checkpoint_block(n_steps: int) -> int:
+    """Steps per checkpointed block of ``SimSettings.checkpoint``: $\\lceil\\sqrt{N}\rceil$."""
+    return max(1, math.isqrt(max(n_steps - 1, 0)) + 1)
+
+
+def _checkpointed_scan(body, carry, xs, n_steps: int):
+    """``lax.scan(body, carry, xs)`` as a scan over ``jax.checkpoint``-ed blocks of
+    b = ``checkpoint_block(n_steps)`` steps (and one shorter block for the remainder): reverse
+    mode stores the loop state at block starts only and recomputes each block once, so it holds
+    O(N/b + b) states for N steps instead of N."""
+    b = checkpoint_block(n_steps)
+    n_blocks, rest = divmod(n_steps, b)
+
+    @jax.checkpoint
+    def block(c, x):
+        return jax.lax.scan(body, c, x)
+
+    main = jax.tree.map(lambda a: a[: n_blocks * b].reshape((n_blocks, b) + a.shape[1:]), xs)
+    carry, out = jax.lax.scan(block, carry, main)
+    out = jax.tree.map(lambda a: a.reshape((n_blocks * b,) + a.shape[2:]), out)
+    if rest:
+        carry, tail = block(carry, jax.tree.map(lambda a: a[n_blocks * b :], xs))
+        out = jax.tree.map(lambda a, t: jnp.concatenate([a, t]), out, tail)
+    return carry, out
 
 
 class SimulationDiverged(RuntimeError):

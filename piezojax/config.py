@@ -7,7 +7,7 @@ controller assume, default = the plant), ``[observer]`` (``theta l_o k_o`` or ``
 ``k_o``), ``[controller]`` (``kind feedback l k1 k2 L1 M1 L2 M2 k_p k_i beta alpha sign_eps``),
 ``[reference]`` and ``[disturbance]`` (``kind`` and that kind's keys), ``[initial]``
 (``f h f_hat h_hat delta_hat allow_outside_barrier``), ``[simulation]`` (``t_end dt mode method
-Ts dtype clip checkpoint``). Unknown keys and missing required keys raise ``ConfigError`` naming
+Ts dtype clip checkpoint remat_step``). Unknown keys and missing required keys raise ``ConfigError`` naming
 the key.
 """
 
@@ -50,7 +50,7 @@ REFERENCE_KINDS = ("squdel", "constant", "step", "sines")
 DISTURBANCE_KINDS = ("paper", "constant", "step", "sines", "none")
 
 _SIM_KEYS = dict(t_end=10.0, dt=1e-3, mode="paper", method="dopri5", Ts=None, dtype="float64",
-                 clip=100.0, checkpoint=False)  # fmt: skip
+                 clip=100.0, checkpoint=False, remat_step=True)  # fmt: skip
 _INITIAL_KEYS = dict(f=1.5, h=2.0, f_hat=0.0, h_hat=0.0, delta_hat=0.0, allow_outside_barrier=False)
 
 
@@ -171,15 +171,14 @@ def parse_config(raw: dict) -> Config:
         _number("simulation", k, sim[k], positive=True)
     if sim["Ts"] is not None:
         _number("simulation", "Ts", sim["Ts"], positive=True)
-    if not isinstance(sim["checkpoint"], bool):
-        raise ConfigError(
-            f"'simulation.checkpoint' must be true or false, got {sim['checkpoint']!r}"
-        )
+    for k in ("checkpoint", "remat_step"):
+        if not isinstance(sim[k], bool):
+            raise ConfigError(f"'simulation.{k}' must be true or false, got {sim[k]!r}")
     try:
         settings = SimSettings(
             t_end=float(sim["t_end"]), dt=float(sim["dt"]), mode=sim["mode"], method=sim["method"],
             Ts=None if sim["Ts"] is None else float(sim["Ts"]), clip=float(sim["clip"]),
-            checkpoint=sim["checkpoint"],
+            checkpoint=sim["checkpoint"], remat_step=sim["remat_step"],
         )  # fmt: skip
     except ValueError as err:
         raise ConfigError(str(err)) from None

@@ -285,6 +285,9 @@ def test_boolean_settings_must_be_booleans(raw):
     raw["simulation"]["checkpoint"] = "yes"
     refused(raw, "simulation.checkpoint")
     raw["simulation"]["checkpoint"] = False
+    raw["simulation"]["remat_step"] = 1
+    refused(raw, "simulation.remat_step")
+    raw["simulation"]["remat_step"] = False
     raw["initial"]["allow_outside_barrier"] = "yes"
     refused(raw, "initial.allow_outside_barrier")
 

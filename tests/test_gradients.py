@@ -19,6 +19,7 @@ from piezojax import (
     simulate,
     trajectory_metrics,
 )
+from piezojax.closed_loop import checkpoint_block
 
 NAMES = ("k1", "k2", "theta", "A", "B", "Gamma")
 K_O = float(ObserverGains.create().k_o)  # held fixed while theta moves
@@ -65,13 +66,51 @@ def test_grad_matches_central_differences_10s():
 
 
 def test_checkpointed_and_plain_gradients_agree():
+    """The default (each step rematerialised), stored residuals (``remat_step=False``) and
+    checkpointed blocks (``checkpoint=True``) give one gradient."""
     st = SimSettings(t_end=10.0)
     x0 = jnp.asarray(X0)
-    plain = jax.jit(jax.grad(lambda x: _ise(x, st)))(x0)
-    ckpt = jax.jit(jax.grad(lambda x: _ise(x, st.replace(checkpoint=True))))(x0)
-    # the same operations, recomputed in the backward pass: equal to roundoff (measured ~1e-15
-    # relative); 1e-10 allows XLA to fuse the recomputation differently
-    np.testing.assert_allclose(ckpt, plain, rtol=1e-10, atol=0)
+    default = jax.jit(jax.grad(lambda x: _ise(x, st)))(x0)
+    for kw in (dict(remat_step=False), dict(checkpoint=True)):
+        other = jax.jit(jax.grad(lambda x, kw=kw: _ise(x, st.replace(**kw))))(x0)
+        # the same operations, recomputed in the backward pass: equal to roundoff (measured
+        # ~1e-15 relative); 1e-10 allows XLA to fuse the recomputation differently
+        np.testing.assert_allclose(other, default, rtol=1e-10, atol=0, err_msg=str(kw))
+
+
+def _residuals_per_step(settings):
+    """Numbers the reverse pass of the ISE stores (the leaves of ``jax.vjp``'s function), per
+    scan step."""
+    _, vjp_fn = jax.vjp(lambda x: _ise(x, settings), jnp.asarray(X0))
+    return sum(leaf.size for leaf in jax.tree.leaves(vjp_fn)) / settings.n_steps
+
+
+def test_remat_and_checkpoint_shrink_the_stored_residuals():
+    """Measured at 2.5 s: about 292 numbers per step stored without ``remat_step``, 32 with it
+    (the loop state, the hoisted signals, the loss's inputs), 4 with checkpointed blocks and
+    signals evaluated in the step (``hoist=False``), which no longer grows with the state."""
+    st = SimSettings(t_end=2.5)
+    stored = _residuals_per_step(st.replace(remat_step=False))
+    remat = _residuals_per_step(st)
+    blocks = _residuals_per_step(st.replace(checkpoint=True, hoist=False))
+    assert remat < stored / 5, (stored, remat)
+    assert blocks < remat / 4, (remat, blocks)
+
+
+def test_checkpoint_blocks_cover_every_step():
+    """Block length ceil(sqrt(N)), and a remainder block when it does not divide N: the same
+    trajectory as the plain scan for N = 1 (one block), a square (50 x 50: 2500 steps) and a
+    prime (2003 steps)."""
+    assert [checkpoint_block(n) for n in (1, 2, 4, 5, 2500, 2003)] == [1, 2, 2, 3, 50, 45]
+    params = LoopParams.create(parameter_set(1))
+    sc = Scenario.create(Squdel.create(), PaperDisturbance.create(1.0))
+    for t_end in (1e-3, 2.5, 2.003):
+        st = SimSettings(t_end=t_end, save=("f", "e"))
+        a = simulate(params, sc, st).signals
+        b = simulate(params, sc, st.replace(checkpoint=True)).signals
+        for k in a:
+            assert a[k].shape == (st.n_steps + 1,)
+            np.testing.assert_array_equal(a[k], b[k], err_msg=f"{t_end} {k}")
 
 
 def test_sampled_mode_gradient_finite_and_matches_fd():
