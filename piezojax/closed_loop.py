@@ -38,6 +38,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import Array
+from jax.custom_batching import custom_vmap
 
 from . import nonsmooth
 from ._pytree import pytree_dataclass
@@ -297,6 +298,14 @@ def _materialize(pred: Array, x, primal: bool = True, tangent: bool = True):
     only without ``remat_step``; each stage's state in the tangent only, which keeps the
     reverse pass from recomputing the stage combinations per cotangent (value_and_grad at batch
     64 with checkpoint: 2.4x faster than without that barrier).
+
+    A tuple of several values passes through one conditional as one stacked array (XLA:CPU has
+    no multi-output fusion, so each separate value would be its own loop): in the forward program
+    as a (k, batch) array, through a custom ``vmap`` rule (``_stacked_cond_identity``); in the
+    tangent program stacked by ``jnp.stack`` (under ``vmap`` a (batch, k) array), only where the
+    batch is at most ``_TANGENT_STACK_MAX_BATCH`` (measured at batch 1: forward 40 -> 27 ms,
+    value_and_grad 149 -> 101 ms; at batch 64 forward 99 -> 86 ms, and the tangent stacked as
+    (batch, k) would be slower there).
     """
     if primal and tangent:
         return _cond_identity(x, pred)
@@ -307,19 +316,67 @@ def _materialize(pred: Array, x, primal: bool = True, tangent: bool = True):
     return x
 
 
+_TANGENT_STACK_MAX_BATCH = 8
+
+
 def _cond_identity(x, pred):
     return jax.lax.cond(pred, lambda a: a, lambda a: jax.tree.map(jnp.zeros_like, a), x)
 
 
+def _stackable(x) -> bool:
+    """Several arrays of one shape and dtype (a tuple to pass through one stacked barrier)."""
+    if not isinstance(x, tuple) or len(x) < 2:
+        return False
+    return len({(jnp.shape(a), jnp.result_type(a)) for a in x}) == 1
+
+
+@custom_vmap
+def _stacked_cond_identity(x, pred):
+    return _cond_identity(x, pred)
+
+
+@_stacked_cond_identity.def_vmap
+def _stacked_cond_identity_vmap(axis_size, in_batched, x, pred):
+    """Batched: the k values stacked as a (k, batch) array (each value contiguous), one cond."""
+    x_batched, pred_batched = in_batched
+    if pred_batched:
+        return jax.vmap(_cond_identity)(x, pred), x_batched
+    if not any(x_batched):
+        return _cond_identity(x, pred), x_batched
+    x = [a if b else jnp.broadcast_to(a, (axis_size,) + jnp.shape(a))
+         for a, b in zip(x, x_batched, strict=True)]  # fmt: skip
+    out = _cond_identity(jnp.stack(x), pred)
+    return tuple(out), tuple(True for _ in x)
+
+
+def _vmap_size(x) -> int | None:
+    """The size of the innermost ``vmap`` over ``x`` at trace time, ``None`` where ``x`` is not
+    batched (a custom-vmap rule runs while the batched program is traced; the probe's output is
+    unused and compiles away)."""
+    seen = []
+
+    @custom_vmap
+    def probe(a):
+        return a
+
+    @probe.def_vmap
+    def _probe_vmap(axis_size, in_batched, a):
+        seen.append(axis_size)
+        return a, in_batched[0]
+
+    probe(jax.lax.stop_gradient(x))
+    return seen[0] if seen else None
+
+
 @jax.custom_jvp
 def _identity_plain_tangent(x, pred):
-    return _cond_identity(x, pred)
+    return _stacked_cond_identity(x, pred) if _stackable(x) else _cond_identity(x, pred)
 
 
 @_identity_plain_tangent.defjvp
 def _identity_plain_tangent_jvp(primals, tangents):
     (x, pred), (dx, _) = primals, tangents
-    return _cond_identity(x, pred), dx
+    return _identity_plain_tangent(x, pred), dx
 
 
 @jax.custom_jvp
@@ -330,6 +387,10 @@ def _identity_barred_tangent(x, pred):
 @_identity_barred_tangent.defjvp
 def _identity_barred_tangent_jvp(primals, tangents):
     (x, pred), (dx, _) = primals, tangents
+    if _stackable(dx):
+        size = _vmap_size(x[0])
+        if size is None or size <= _TANGENT_STACK_MAX_BATCH:
+            return x, tuple(_cond_identity(jnp.stack(dx), pred))
     return x, _cond_identity(dx, pred)
 
 

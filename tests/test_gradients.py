@@ -15,6 +15,7 @@ from piezojax import (
     Scenario,
     SimSettings,
     Squdel,
+    closed_loop,
     parameter_set,
     simulate,
     trajectory_metrics,
@@ -76,6 +77,24 @@ def test_checkpointed_and_plain_gradients_agree():
         # the same operations, recomputed in the backward pass: equal to roundoff (measured
         # ~1e-15 relative); 1e-10 allows XLA to fuse the recomputation differently
         np.testing.assert_allclose(other, default, rtol=1e-10, atol=0, err_msg=str(kw))
+
+
+def test_batched_and_second_order_derivatives():
+    """``vmap`` of ``grad`` and of ``jacfwd`` equal a Python loop, on both sides of the batch size
+    where the tangent barriers change layout (``closed_loop._TANGENT_STACK_MAX_BATCH``), and the
+    Hessian through the rematerialised step equals the one through stored residuals."""
+    st = SimSettings(t_end=0.2)
+    grad = jax.jit(jax.grad(lambda x: _ise(x, st)))
+    for n in (3, closed_loop._TANGENT_STACK_MAX_BATCH + 2):
+        xs = jnp.asarray(X0) * jnp.linspace(0.98, 1.02, n)[:, None]
+        loop = np.stack([grad(x) for x in xs])
+        for how in (jax.grad, jax.jacfwd):
+            batched = jax.jit(jax.vmap(how(lambda x: _ise(x, st))))(xs)
+            np.testing.assert_allclose(batched, loop, rtol=1e-12, atol=0, err_msg=f"{n} {how}")
+    hess = jax.jit(jax.hessian(lambda x: _ise(x, st)))(jnp.asarray(X0))
+    stored = jax.jit(jax.hessian(lambda x: _ise(x, st.replace(remat_step=False))))(jnp.asarray(X0))
+    assert np.all(np.isfinite(hess))
+    np.testing.assert_allclose(hess, stored, rtol=1e-10, atol=1e-14 * np.max(np.abs(stored)))
 
 
 def _residuals_per_step(settings):
