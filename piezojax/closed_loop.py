@@ -299,13 +299,12 @@ def _materialize(pred: Array, x, primal: bool = True, tangent: bool = True):
     reverse pass from recomputing the stage combinations per cotangent (value_and_grad at batch
     64 with checkpoint: 2.4x faster than without that barrier).
 
-    A tuple of several values passes through one conditional as one stacked array (XLA:CPU has
-    no multi-output fusion, so each separate value would be its own loop): in the forward program
-    as a (k, batch) array, through a custom ``vmap`` rule (``_stacked_cond_identity``); in the
-    tangent program stacked by ``jnp.stack`` (under ``vmap`` a (batch, k) array), only where the
-    batch is at most ``_TANGENT_STACK_MAX_BATCH`` (measured at batch 1: forward 40 -> 27 ms,
-    value_and_grad 149 -> 101 ms; at batch 64 forward 99 -> 86 ms, and the tangent stacked as
-    (batch, k) would be slower there).
+    A tuple of several values passes the forward program's barrier as one stacked (k, batch)
+    array, through a custom ``vmap`` rule (``_stacked_cond_identity``): XLA:CPU has no
+    multi-output fusion, so each separate value would be its own loop. Measured on the stage
+    derivatives: forward at batch 1 40 -> 26 ms, at batch 64 99 -> 86 ms, value_and_grad at
+    batch 1 149 -> 102 ms. Stacking the stage states' tangents as well (``jnp.stack``: a (batch,
+    k) array under ``vmap``; a custom rule cannot be transposed) measured no faster.
     """
     if primal and tangent:
         return _cond_identity(x, pred)
@@ -314,9 +313,6 @@ def _materialize(pred: Array, x, primal: bool = True, tangent: bool = True):
     if tangent:
         return _identity_barred_tangent(x, pred)
     return x
-
-
-_TANGENT_STACK_MAX_BATCH = 8
 
 
 def _cond_identity(x, pred):
@@ -330,9 +326,13 @@ def _stackable(x) -> bool:
     return len({(jnp.shape(a), jnp.result_type(a)) for a in x}) == 1
 
 
+def _stack_cond_unstack(x, pred):
+    return tuple(_cond_identity(jnp.stack(x), pred))
+
+
 @custom_vmap
 def _stacked_cond_identity(x, pred):
-    return _cond_identity(x, pred)
+    return _stack_cond_unstack(x, pred)
 
 
 @_stacked_cond_identity.def_vmap
@@ -342,30 +342,10 @@ def _stacked_cond_identity_vmap(axis_size, in_batched, x, pred):
     if pred_batched:
         return jax.vmap(_cond_identity)(x, pred), x_batched
     if not any(x_batched):
-        return _cond_identity(x, pred), x_batched
+        return _stack_cond_unstack(x, pred), x_batched
     x = [a if b else jnp.broadcast_to(a, (axis_size,) + jnp.shape(a))
          for a, b in zip(x, x_batched, strict=True)]  # fmt: skip
-    out = _cond_identity(jnp.stack(x), pred)
-    return tuple(out), tuple(True for _ in x)
-
-
-def _vmap_size(x) -> int | None:
-    """The size of the innermost ``vmap`` over ``x`` at trace time, ``None`` where ``x`` is not
-    batched (a custom-vmap rule runs while the batched program is traced; the probe's output is
-    unused and compiles away)."""
-    seen = []
-
-    @custom_vmap
-    def probe(a):
-        return a
-
-    @probe.def_vmap
-    def _probe_vmap(axis_size, in_batched, a):
-        seen.append(axis_size)
-        return a, in_batched[0]
-
-    probe(jax.lax.stop_gradient(x))
-    return seen[0] if seen else None
+    return _stack_cond_unstack(x, pred), tuple(True for _ in x)
 
 
 @jax.custom_jvp
@@ -387,10 +367,6 @@ def _identity_barred_tangent(x, pred):
 @_identity_barred_tangent.defjvp
 def _identity_barred_tangent_jvp(primals, tangents):
     (x, pred), (dx, _) = primals, tangents
-    if _stackable(dx):
-        size = _vmap_size(x[0])
-        if size is None or size <= _TANGENT_STACK_MAX_BATCH:
-            return x, tuple(_cond_identity(jnp.stack(dx), pred))
     return x, _cond_identity(dx, pred)
 
 

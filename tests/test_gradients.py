@@ -15,7 +15,6 @@ from piezojax import (
     Scenario,
     SimSettings,
     Squdel,
-    closed_loop,
     parameter_set,
     simulate,
     trajectory_metrics,
@@ -80,12 +79,12 @@ def test_checkpointed_and_plain_gradients_agree():
 
 
 def test_batched_and_second_order_derivatives():
-    """``vmap`` of ``grad`` and of ``jacfwd`` equal a Python loop, on both sides of the batch size
-    where the tangent barriers change layout (``closed_loop._TANGENT_STACK_MAX_BATCH``), and the
-    Hessian through the rematerialised step equals the one through stored residuals."""
+    """``vmap`` of ``grad`` and of ``jacfwd`` equal a Python loop (through the custom batching
+    rule of the stacked fusion barrier), and the Hessian through the rematerialised step equals
+    the one through stored residuals (that rule first broke it)."""
     st = SimSettings(t_end=0.2)
     grad = jax.jit(jax.grad(lambda x: _ise(x, st)))
-    for n in (3, closed_loop._TANGENT_STACK_MAX_BATCH + 2):
+    for n in (1, 3):
         xs = jnp.asarray(X0) * jnp.linspace(0.98, 1.02, n)[:, None]
         loop = np.stack([grad(x) for x in xs])
         for how in (jax.grad, jax.jacfwd):
