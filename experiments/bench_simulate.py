@@ -20,7 +20,8 @@ grid are hoisted once. Measured in one run on this machine:
 - piezojax's first-call compile time and the cost of ``jax.grad`` of the ISE with respect to the
   controller gains (k1, k2) relative to one forward simulation (batch 1, and batch 64 with a
   summed loss), for the default reverse pass (each step rematerialised), stored residuals
-  (``remat_step=False``) and checkpointed blocks (``checkpoint=True``).
+  (``remat_step=False``) and checkpointed blocks (``checkpoint=True``), and of the default
+  gradient with respect to every parameter of the loop.
 
 Scenario-steps per second = batch × steps / wall time (best of ``--repeats``); it does not depend
 on the horizon, so the slow baselines run shorter horizons (stated in the table).
@@ -151,6 +152,16 @@ class JaxBench:
         gains = dataclasses.replace(self.gains, k1=k12[0], k2=k12[1])
         return jnp.sum(jax.vmap(lambda p: self._metrics(p, gains)["ise"])(plant))
 
+    def ise_every(self, plant, model, observer, gains):
+        """Summed ISE of the batch as a function of every parameter of the loop."""
+
+        def one(p):
+            params = pj.LoopParams.create(p, model=model, observer=observer, controller=gains)
+            traj = pj.simulate(params, self.scenario, self.settings, check=False)
+            return pj.trajectory_metrics(traj, self.gains.l)["ise"]
+
+        return jnp.sum(jax.vmap(one)(plant))
+
 
 def bench_jax(t_end, batches, repeats, rows, log):
     """piezojax rows: float64 and float32, 1 device and 2 sharded devices."""
@@ -216,7 +227,8 @@ GRAD_VARIANTS = {  # label: SimSettings keywords of the reverse pass
 def bench_grad(t_end, batches, repeats, log):
     """Cost of value_and_grad of the (summed) ISE w.r.t. (k1, k2) relative to the forward ISE,
     for each reverse-mode variant of ``GRAD_VARIANTS`` (the forward is the same plain
-    simulation)."""
+    simulation), and of the default w.r.t. every parameter of the loop (plant, model, observer,
+    controller)."""
     out = []
     fwd = jax.jit(JaxBench(t_end, jnp.float64).ise_loss)
     for B, variant in [(B, v) for v in GRAD_VARIANTS for B in batches]:
@@ -236,6 +248,22 @@ def bench_grad(t_end, batches, repeats, log):
                         grad=np.asarray(grad).tolist(), grad_fd=fd))  # fmt: skip
         log(f"  grad B={B} {variant}: forward {t_f * 1e3:.1f} ms, value_and_grad {t_g * 1e3:.1f} ms, "
             f"ratio {t_g / t_f:.2f}; grad {np.asarray(grad)} vs central FD {np.asarray(fd)}")  # fmt: skip
+    bench = JaxBench(t_end, jnp.float64)
+    vg = jax.jit(jax.value_and_grad(bench.ise_every, argnums=(0, 1, 2, 3)))
+    for B in batches:
+        plant = bench.plant(perturbed_plants(B), device=jax.devices()[0])
+        args = (plant, bench.model, bench.observer, bench.gains)
+        k12 = jnp.array([float(bench.gains.k1), float(bench.gains.k2)])
+        jax.block_until_ready(fwd(plant, k12))
+        value, grad = jax.block_until_ready(vg(*args))
+        n_leaves = sum(leaf.size for leaf in jax.tree.leaves(grad))
+        t_f = best_time(lambda p=plant, k=k12: fwd(p, k), repeats)
+        t_g = best_time(lambda a=args: vg(*a), repeats)
+        out.append(dict(batch=B, variant="default, every parameter", settings={}, t_end=t_end,
+                        forward_s=t_f, value_and_grad_s=t_g, ratio=t_g / t_f, loss=float(value),
+                        n_gradient_entries=n_leaves))  # fmt: skip
+        log(f"  grad B={B} default, every parameter ({n_leaves} numbers): forward {t_f * 1e3:.1f} ms, "
+            f"value_and_grad {t_g * 1e3:.1f} ms, ratio {t_g / t_f:.2f}")  # fmt: skip
     return out
 
 
