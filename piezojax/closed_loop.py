@@ -38,7 +38,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import Array
-from jax.custom_batching import custom_vmap
+from jax.extend.core import Primitive
+from jax.interpreters import ad, batching, mlir
 
 from . import nonsmooth
 from ._pytree import pytree_dataclass
@@ -299,15 +300,18 @@ def _materialize(pred: Array, x, primal: bool = True, tangent: bool = True):
     reverse pass from recomputing the stage combinations per cotangent (value_and_grad at batch
     64 with checkpoint: 2.4x faster than without that barrier).
 
-    A tuple of several values passes the forward program's barrier as one stacked (k, batch)
-    array, through a custom ``vmap`` rule (``_stacked_cond_identity``): XLA:CPU has no
-    multi-output fusion, so each separate value would be its own loop. Measured on the stage
-    derivatives: forward at batch 1 40 -> 26 ms, at batch 64 99 -> 86 ms, value_and_grad at
-    batch 1 149 -> 102 ms. Stacking the stage states' tangents as well (``jnp.stack``: a (batch,
-    k) array under ``vmap``; a custom rule cannot be transposed) measured no faster.
+    Several values of one shape pass a barrier as one stacked array (XLA:CPU has no
+    multi-output fusion, so each separate value would be its own loop), under ``vmap`` a
+    (k, batch) array so that each value stays contiguous. The barrier is a primitive
+    (``_barrier_p``) with its own batching, JVP and transpose rules, so the stacking holds in
+    whichever order ``vmap`` and reverse mode reach it (a ``jnp.stack`` inside the batched
+    function would give (batch, k): measured slower at batch 64; a custom ``vmap`` rule is not
+    transposed). Measured (value_and_grad of the ISE w.r.t. k1, k2, 10 s): forward at batch 1
+    40 -> 26 ms, at batch 64 99 -> 86 ms; gradient at batch 1 149 -> 101 ms, at batch 64
+    unchanged within noise.
     """
     if primal and tangent:
-        return _cond_identity(x, pred)
+        return _fusion_barrier(x, pred)
     if primal:
         return _identity_plain_tangent(x, pred)
     if tangent:
@@ -326,31 +330,64 @@ def _stackable(x) -> bool:
     return len({(jnp.shape(a), jnp.result_type(a)) for a in x}) == 1
 
 
-def _stack_cond_unstack(x, pred):
-    return tuple(_cond_identity(jnp.stack(x), pred))
+def _stacked_barrier(xs, pred) -> list:
+    """``xs`` through one conditional: stacked along a new leading axis where they share shape
+    and dtype (one loop writes them all), else as a tuple."""
+    xs = tuple(xs)
+    if _stackable(xs):
+        return list(_cond_identity(jnp.stack(xs), pred))
+    return list(_cond_identity(xs, pred))
 
 
-@custom_vmap
-def _stacked_cond_identity(x, pred):
-    return _stack_cond_unstack(x, pred)
+# The barrier as a primitive, so that it batches (stacking the batched values as a (k, batch)
+# array: each value contiguous) and transposes (the barrier on the cotangents) by its own rules,
+# in whichever order vmap and reverse mode reach it.
+_barrier_p = Primitive("piezojax_fusion_barrier")
+_barrier_p.multiple_results = True
+_barrier_p.def_impl(lambda *args: _stacked_barrier(args[:-1], args[-1]))
+_barrier_p.def_abstract_eval(lambda *avals: list(avals[:-1]))
+mlir.register_lowering(
+    _barrier_p,
+    mlir.lower_fun(lambda *args: _stacked_barrier(args[:-1], args[-1]), multiple_results=True),
+)
 
 
-@_stacked_cond_identity.def_vmap
-def _stacked_cond_identity_vmap(axis_size, in_batched, x, pred):
-    """Batched: the k values stacked as a (k, batch) array (each value contiguous), one cond."""
-    x_batched, pred_batched = in_batched
-    if pred_batched:
-        return jax.vmap(_cond_identity)(x, pred), x_batched
-    if not any(x_batched):
-        return _stack_cond_unstack(x, pred), x_batched
-    x = [a if b else jnp.broadcast_to(a, (axis_size,) + jnp.shape(a))
-         for a, b in zip(x, x_batched, strict=True)]  # fmt: skip
-    return _stack_cond_unstack(x, pred), tuple(True for _ in x)
+def _barrier_jvp(primals, tangents):
+    tangents = [ad.instantiate_zeros(t) for t in tangents[:-1]]
+    return _barrier_p.bind(*primals), _barrier_p.bind(*tangents, primals[-1])
+
+
+def _barrier_transpose(cts, *args):
+    pred = args[-1]
+    cts = [ad.instantiate_zeros(c) for c in cts]
+    return list(_barrier_p.bind(*cts, pred)) + [None]
+
+
+def _barrier_batch(args, dims):
+    *xs, pred = args
+    *x_dims, pred_dim = dims
+    size = next(a.shape[d] for a, d in zip(args, dims, strict=True) if d is not None)
+    xs = [batching.bdim_at_front(x, d, size) for x, d in zip(xs, x_dims, strict=True)]
+    if pred_dim is not None:  # not the loop's case (its predicate is the unbatched counter)
+        pred = batching.bdim_at_front(pred, pred_dim, size)
+        return list(jax.vmap(lambda p, *a: _stacked_barrier(a, p))(pred, *xs)), [0] * len(xs)
+    return _stacked_barrier(xs, pred), [0] * len(xs)
+
+
+ad.primitive_jvps[_barrier_p] = _barrier_jvp
+ad.primitive_transposes[_barrier_p] = _barrier_transpose
+batching.primitive_batchers[_barrier_p] = _barrier_batch
+
+
+def _fusion_barrier(x, pred):
+    """The pytree ``x`` unchanged, through ``_barrier_p``."""
+    leaves, tree = jax.tree.flatten(x)
+    return jax.tree.unflatten(tree, _barrier_p.bind(*leaves, pred))
 
 
 @jax.custom_jvp
 def _identity_plain_tangent(x, pred):
-    return _stacked_cond_identity(x, pred) if _stackable(x) else _cond_identity(x, pred)
+    return _fusion_barrier(x, pred)
 
 
 @_identity_plain_tangent.defjvp
@@ -367,7 +404,7 @@ def _identity_barred_tangent(x, pred):
 @_identity_barred_tangent.defjvp
 def _identity_barred_tangent_jvp(primals, tangents):
     (x, pred), (dx, _) = primals, tangents
-    return x, _cond_identity(dx, pred)
+    return x, _fusion_barrier(dx, pred)
 
 
 def _measurement(carry: LoopCarry, delay, settings: SimSettings):

@@ -163,3 +163,48 @@ def test_fusion_barriers_are_identities_in_value_jvp_and_vjp():
             total = lambda y, g=g: g(y).sum()  # noqa: E731
             np.testing.assert_array_equal(jax.grad(total)(x), jax.grad(lambda y: f(y).sum())(x))
             np.testing.assert_array_equal(jax.vmap(jax.grad(g))(x), jax.vmap(jax.grad(f))(x))
+
+
+def test_stacked_fusion_barrier_is_an_identity_under_every_transformation():
+    """Several values pass ``_materialize`` stacked (a primitive with its own batching, JVP and
+    transpose rules): values, JVP, VJP, the linear transpose, vmap over some of the values, a
+    batched predicate and second derivatives all equal those of the plain function."""
+    from piezojax.closed_loop import _materialize
+
+    pred = jnp.asarray(True)
+
+    def f(a, b, c, barrier):
+        if barrier is not None:
+            a, b, c = _materialize(pred if barrier[2] is None else barrier[2], (a, b, c),
+                                   barrier[0], barrier[1])  # fmt: skip
+        return jnp.tanh(a) * b + c**3
+
+    x = jnp.linspace(-2.0, 2.0, 5)
+    args = (x, x**2 + 1.0, 0.5 * x)
+    plain = lambda *a: f(*a, None)  # noqa: E731
+    for how in ((True, False, None), (False, True, None), (True, True, None)):
+        g = lambda *a, h=how: f(*a, h)  # noqa: E731
+        np.testing.assert_array_equal(g(*args), plain(*args))
+        for i in range(3):
+            dg, df = (jax.grad(lambda *a, fn=fn, i=i: fn(*a)[i], argnums=(0, 1, 2))(*args)
+                      for fn in (g, plain))  # fmt: skip
+            np.testing.assert_allclose(dg, df, rtol=1e-15, atol=0)
+        t = (x, -x, 2 * x)
+        np.testing.assert_allclose(jax.jvp(g, args, t)[1], jax.jvp(plain, args, t)[1], rtol=1e-15)
+        for axes in ((0, None, 0), (None, 0, None), (0, 0, 0)):
+            vg = jax.vmap(jax.grad(lambda a, b, c, fn=g: fn(a, b, c).sum(), argnums=(0, 1, 2)),
+                          in_axes=axes)  # fmt: skip
+            vp = jax.vmap(jax.grad(lambda a, b, c: plain(a, b, c).sum(), argnums=(0, 1, 2)),
+                          in_axes=axes)  # fmt: skip
+            a3 = tuple(a if ax == 0 else a[0] for a, ax in zip(args, axes, strict=True))
+            np.testing.assert_allclose(vg(*a3), vp(*a3), rtol=1e-15, atol=0)
+        hess = jax.hessian(lambda a, fn=g: fn(a, args[1], args[2]).sum())(x)
+        np.testing.assert_allclose(hess, jax.hessian(lambda a: plain(a, *args[1:]).sum())(x),
+                                   rtol=1e-15, atol=0)  # fmt: skip
+    lin = jax.linear_transpose(lambda a, b, c: _materialize(pred, (a, b, c)), *args)
+    ct = (x + 3.0, -x, x**3)
+    for got, want in zip(lin(ct), ct, strict=True):
+        np.testing.assert_array_equal(got, want)
+    preds = jnp.array([True, True, True, True, True])
+    batched = jax.vmap(lambda p, a, b, c: f(a, b, c, (True, True, p)))(preds, *args)
+    np.testing.assert_array_equal(batched, plain(*args))
