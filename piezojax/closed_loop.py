@@ -69,7 +69,7 @@ class SimSettings:
     | "rk4", ``Ts`` [s] controller period of the sampled mode (a multiple of ``dt``; default
     ``dt``), ``clip`` the published ±100 rate limit (paper mode), ``remat_step`` (default) makes
     reverse mode recompute each step from its start state instead of storing the step's
-    intermediate values (``jax.checkpoint`` around ``step``: on XLA:CPU the gradient is about 1.7x
+    intermediate values (``jax.checkpoint`` around ``step``: on XLA:CPU the gradient is 1.6-2x
     cheaper so; ``False`` stores them), ``checkpoint`` (opt-in, for long horizons) also
     checkpoints blocks of about $\sqrt N$ steps in ``simulate``, so that reverse mode stores
     $O(\sqrt N)$ loop states instead of $N$ (one more forward pass), ``hoist`` evaluates the signals on
