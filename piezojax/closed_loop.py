@@ -358,9 +358,12 @@ def _barrier_jvp(primals, tangents):
 
 
 def _barrier_transpose(cts, *args):
-    pred = args[-1]
-    cts = [ad.instantiate_zeros(c) for c in cts]
-    return list(_barrier_p.bind(*cts, pred)) + [None]
+    """The barrier on the cotangents of the linear inputs (the others get none)."""
+    *xs, pred = args
+    linear = [ad.is_undefined_primal(x) for x in xs]
+    cts = [ad.instantiate_zeros(c) for c, lin in zip(cts, linear, strict=True) if lin]
+    out = iter(_barrier_p.bind(*cts, pred) if cts else ())
+    return [next(out) if lin else None for lin in linear] + [None]
 
 
 def _barrier_batch(args, dims):
@@ -628,7 +631,7 @@ def _simulate(params: LoopParams, scenario: Scenario, settings: SimSettings, noi
 
 
 def checkpoint_block(n_steps: int) -> int:
-    """Steps per checkpointed block of ``SimSettings.checkpoint``: $\\lceil\\sqrt{N}\rceil$."""
+    """Steps per checkpointed block of ``SimSettings.checkpoint``: $\\lceil\\sqrt{N}\\rceil$."""
     return max(1, math.isqrt(max(n_steps - 1, 0)) + 1)
 
 

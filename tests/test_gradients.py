@@ -189,6 +189,10 @@ def test_stacked_fusion_barrier_is_an_identity_under_every_transformation():
             dg, df = (jax.grad(lambda *a, fn=fn, i=i: fn(*a)[i], argnums=(0, 1, 2))(*args)
                       for fn in (g, plain))  # fmt: skip
             np.testing.assert_allclose(dg, df, rtol=1e-15, atol=0)
+        for i in range(3):  # one argument differentiated, the others constant
+            d1, d0 = (jax.grad(lambda a, fn=fn, i=i: fn(*args[:i], a, *args[i + 1 :]).sum())(args[i])
+                      for fn in (g, plain))  # fmt: skip
+            np.testing.assert_allclose(d1, d0, rtol=1e-15, atol=0)
         t = (x, -x, 2 * x)
         np.testing.assert_allclose(jax.jvp(g, args, t)[1], jax.jvp(plain, args, t)[1], rtol=1e-15)
         for axes in ((0, None, 0), (None, 0, None), (0, 0, 0)):
