@@ -369,12 +369,15 @@ def _barrier_transpose(cts, *args):
 def _barrier_batch(args, dims):
     *xs, pred = args
     *x_dims, pred_dim = dims
-    size = next(a.shape[d] for a, d in zip(args, dims, strict=True) if d is not None)
-    xs = [batching.bdim_at_front(x, d, size) for x, d in zip(xs, x_dims, strict=True)]
     if pred_dim is not None:  # not the loop's case (its predicate is the unbatched counter)
+        size = pred.shape[pred_dim]
+        xs = [batching.bdim_at_front(x, d, size) for x, d in zip(xs, x_dims, strict=True)]
         pred = batching.bdim_at_front(pred, pred_dim, size)
         return list(jax.vmap(lambda p, *a: _stacked_barrier(a, p))(pred, *xs)), [0] * len(xs)
-    return _stacked_barrier(xs, pred), [0] * len(xs)
+    # batched values with the batch axis in front; unbatched ones stay so (a custom JVP whose
+    # primal output is unbatched needs its tangent unbatched too)
+    xs = [x if d is None else jnp.moveaxis(x, d, 0) for x, d in zip(xs, x_dims, strict=True)]
+    return _stacked_barrier(xs, pred), [None if d is None else 0 for d in x_dims]
 
 
 ad.primitive_jvps[_barrier_p] = _barrier_jvp

@@ -209,6 +209,21 @@ def test_stacked_fusion_barrier_is_an_identity_under_every_transformation():
     ct = (x + 3.0, -x, x**3)
     for got, want in zip(lin(ct), ct, strict=True):
         np.testing.assert_array_equal(got, want)
+    # a batched and an unbatched value through the tangent barrier in a checkpointed scan under
+    # vmap (the loop's case): the unbatched one's tangent must stay unbatched, as its primal is
+    K = jnp.arange(3.0)
+
+    def h(a, k, barrier=True):
+        def body(c, _):
+            c2, k2 = _materialize(pred, (c, k), False, True) if barrier else (c, k)
+            return jnp.sin(c2) * k2[1] + k2[2], None
+
+        return jax.lax.scan(jax.checkpoint(body), a, None, length=3)[0]
+
+    dK = [jax.grad(lambda k, b=b: jax.vmap(lambda a: h(a, k, b))(x + 0.3).sum())(K)
+          for b in (True, False)]  # fmt: skip
+    assert np.all(dK[1][1:] != 0)
+    np.testing.assert_allclose(dK[0], dK[1], rtol=1e-15, atol=0)
     preds = jnp.array([True, True, True, True, True])
     batched = jax.vmap(lambda p, a, b, c: f(a, b, c, (True, True, p)))(preds, *args)
     np.testing.assert_array_equal(batched, plain(*args))
