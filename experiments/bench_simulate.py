@@ -119,13 +119,15 @@ class JaxBench:
         self.run = jax.jit(self._run)
         self.run_online = jax.jit(self._run_online)
 
-    def params(self, plant, gains=None):
+    def params(self, plant, gains=None, model=None, observer=None):
         return pj.LoopParams.create(
-            plant, model=self.model, observer=self.observer, controller=gains or self.gains
-        )
+            plant, model=model or self.model, observer=observer or self.observer,
+            controller=gains or self.gains,
+        )  # fmt: skip
 
-    def _metrics(self, plant, gains=None):
-        traj = pj.simulate(self.params(plant, gains), self.scenario, self.settings, check=False)
+    def _metrics(self, plant, gains=None, model=None, observer=None):
+        params = self.params(plant, gains, model, observer)
+        traj = pj.simulate(params, self.scenario, self.settings, check=False)
         m = pj.trajectory_metrics(traj, self.gains.l)
         return {k: m[k] for k in METRIC_KEYS}
 
@@ -154,13 +156,7 @@ class JaxBench:
 
     def ise_every(self, plant, model, observer, gains):
         """Summed ISE of the batch as a function of every parameter of the loop."""
-
-        def one(p):
-            params = pj.LoopParams.create(p, model=model, observer=observer, controller=gains)
-            traj = pj.simulate(params, self.scenario, self.settings, check=False)
-            return pj.trajectory_metrics(traj, self.gains.l)["ise"]
-
-        return jnp.sum(jax.vmap(one)(plant))
+        return jnp.sum(jax.vmap(lambda p: self._metrics(p, gains, model, observer)["ise"])(plant))
 
 
 def bench_jax(t_end, batches, repeats, rows, log):

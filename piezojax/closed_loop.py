@@ -323,18 +323,11 @@ def _cond_identity(x, pred):
     return jax.lax.cond(pred, lambda a: a, lambda a: jax.tree.map(jnp.zeros_like, a), x)
 
 
-def _stackable(x) -> bool:
-    """Several arrays of one shape and dtype (a tuple to pass through one stacked barrier)."""
-    if not isinstance(x, tuple) or len(x) < 2:
-        return False
-    return len({(jnp.shape(a), jnp.result_type(a)) for a in x}) == 1
-
-
 def _stacked_barrier(xs, pred) -> list:
-    """``xs`` through one conditional: stacked along a new leading axis where they share shape
-    and dtype (one loop writes them all), else as a tuple."""
+    """``xs`` through one conditional: stacked along a new leading axis where there are several
+    of one shape and dtype (one loop writes them all), else as a tuple."""
     xs = tuple(xs)
-    if _stackable(xs):
+    if len(xs) > 1 and len({(jnp.shape(a), jnp.result_type(a)) for a in xs}) == 1:
         return list(_cond_identity(jnp.stack(xs), pred))
     return list(_cond_identity(xs, pred))
 
@@ -399,7 +392,7 @@ def _identity_plain_tangent(x, pred):
 @_identity_plain_tangent.defjvp
 def _identity_plain_tangent_jvp(primals, tangents):
     (x, pred), (dx, _) = primals, tangents
-    return _identity_plain_tangent(x, pred), dx
+    return _fusion_barrier(x, pred), dx
 
 
 @jax.custom_jvp

@@ -79,9 +79,9 @@ def test_checkpointed_and_plain_gradients_agree():
 
 
 def test_batched_and_second_order_derivatives():
-    """``vmap`` of ``grad`` and of ``jacfwd`` equal a Python loop (through the custom batching
-    rule of the stacked fusion barrier), and the Hessian through the rematerialised step equals
-    the one through stored residuals (that rule first broke it)."""
+    """``vmap`` of ``grad`` and of ``jacfwd`` equal a Python loop (through the batching rule of
+    the stacked fusion barrier), and the Hessian through the rematerialised step equals the one
+    through stored residuals (an earlier batching rule of that barrier broke it)."""
     st = SimSettings(t_end=0.2)
     grad = jax.jit(jax.grad(lambda x: _ise(x, st)))
     for n in (1, 3):
