@@ -283,7 +283,7 @@ def _signals(z, v, h_dot, h_hat_dot, w, aux):
     )  # fmt: skip
 
 
-def _materialize(pred: Array, x, primal: bool = True, tangent: bool = True):
+def _materialize(pred: Array, x, primal: bool | str = True, tangent: bool = True):
     """``x`` unchanged, behind a ``lax.cond`` that XLA cannot fuse through (performance only).
 
     XLA:CPU fuses a whole Dormand-Prince step into elementwise loops that recompute every shared
@@ -293,12 +293,18 @@ def _materialize(pred: Array, x, primal: bool = True, tangent: bool = True):
     materialize once; the values are untouched.
 
     ``primal`` puts the barrier in the forward program, ``tangent`` in the linearised (and so
-    the transposed, reverse-mode) program; a custom JVP separates the two. Where each goes in
-    the paper step (``_paper_step``) was measured with ``experiments/bench_simulate.py``: the
-    control law's output v in both; each stage's derivative in the forward, and in the tangent
-    only without ``remat_step``; each stage's state in the tangent only, which keeps the
-    reverse pass from recomputing the stage combinations per cotangent (value_and_grad at batch
-    64 with checkpoint: 2.4x faster than without that barrier).
+    the transposed, reverse-mode) program; a custom JVP separates the two. ``primal =
+    "differentiated"`` puts it in the forward program only where that is differentiated (the
+    primal half of a JVP, which is also what ``remat_step`` recomputes in the reverse pass),
+    so that a plain simulation does not see it. Where each goes in the paper step
+    (``_paper_step``) was measured with ``experiments/bench_simulate.py``: the control law's
+    output v in both; each stage's derivative in the forward, and in the tangent only without
+    ``remat_step``; each stage's state in the tangent, which keeps the reverse pass from
+    recomputing the stage combinations per cotangent (value_and_grad at batch 64 with
+    checkpoint: 2.4x faster than without that barrier), and in the differentiated forward, so
+    that the recomputed step writes the seven stage values as one loop instead of one each
+    (value_and_grad w.r.t. k1, k2 at batch 64: 488-520 -> 436-444 ms; batch 1 and the plain
+    forward unchanged).
 
     Several values of one shape pass a barrier as one stacked array (XLA:CPU has no
     multi-output fusion, so each separate value would be its own loop), under ``vmap`` a
@@ -310,6 +316,10 @@ def _materialize(pred: Array, x, primal: bool = True, tangent: bool = True):
     40 -> 26 ms, at batch 64 99 -> 86 ms; gradient at batch 1 149 -> 101 ms, at batch 64
     unchanged within noise.
     """
+    if primal == "differentiated":
+        if not tangent:
+            raise ValueError("primal='differentiated' bars the tangent too")
+        return _identity_barred_when_differentiated(x, pred)
     if primal and tangent:
         return _fusion_barrier(x, pred)
     if primal:
@@ -406,6 +416,17 @@ def _identity_barred_tangent_jvp(primals, tangents):
     return x, _fusion_barrier(dx, pred)
 
 
+@jax.custom_jvp
+def _identity_barred_when_differentiated(x, pred):
+    return x
+
+
+@_identity_barred_when_differentiated.defjvp
+def _identity_barred_when_differentiated_jvp(primals, tangents):
+    (x, pred), (dx, _) = primals, tangents
+    return _fusion_barrier(x, pred), _fusion_barrier(dx, pred)
+
+
 def _measurement(carry: LoopCarry, delay, settings: SimSettings):
     """``(f(t_n - dT) [mN], d == 0)`` for the step's delay d (the held sample and whether the
     sensor sees the current force instead), or ``None`` when ``max_delay = 0`` (no buffer)."""
@@ -453,7 +474,7 @@ def _paper_step(m: LoopModel, carry: LoopCarry, w: dict, noise, settings: SimSet
     n_x = _n_internal(m.plant)
 
     def field(z, wi):
-        z = _materialize(pred, z, primal=False)
+        z = _materialize(pred, z, primal="differentiated")
         f, h, u, fh, hh, dh, ie = z[:7]
         x = z[7] if n_x else None
         y = _sense(f, held, noise)

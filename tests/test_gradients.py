@@ -6,6 +6,7 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from piezojax import (
     ControllerGains,
@@ -149,20 +150,22 @@ def test_sampled_mode_gradient_finite_and_matches_fd():
 
 def test_fusion_barriers_are_identities_in_value_jvp_and_vjp():
     """``closed_loop._materialize`` (performance only) must not change a value or a derivative
-    in any of its four placements, batched or not."""
+    in any of its placements, batched or not."""
     from piezojax.closed_loop import _materialize
 
     pred = jnp.asarray(True)
     f = lambda x: jnp.tanh(x) * x  # noqa: E731
     x = jnp.linspace(-2.0, 2.0, 5)
-    for primal in (False, True):
-        for tangent in (False, True):
-            g = lambda y, p=primal, t=tangent: f(_materialize(pred, (y,), p, t)[0])  # noqa: E731
-            np.testing.assert_array_equal(g(x), f(x))
-            np.testing.assert_array_equal(jax.jvp(g, (x,), (x,))[1], jax.jvp(f, (x,), (x,))[1])
-            total = lambda y, g=g: g(y).sum()  # noqa: E731
-            np.testing.assert_array_equal(jax.grad(total)(x), jax.grad(lambda y: f(y).sum())(x))
-            np.testing.assert_array_equal(jax.vmap(jax.grad(g))(x), jax.vmap(jax.grad(f))(x))
+    places = ((False, False), (False, True), (True, False), (True, True), ("differentiated", True))
+    for primal, tangent in places:
+        g = lambda y, p=primal, t=tangent: f(_materialize(pred, (y,), p, t)[0])  # noqa: E731
+        np.testing.assert_array_equal(g(x), f(x))
+        np.testing.assert_array_equal(jax.jvp(g, (x,), (x,))[1], jax.jvp(f, (x,), (x,))[1])
+        total = lambda y, g=g: g(y).sum()  # noqa: E731
+        np.testing.assert_array_equal(jax.grad(total)(x), jax.grad(lambda y: f(y).sum())(x))
+        np.testing.assert_array_equal(jax.vmap(jax.grad(g))(x), jax.vmap(jax.grad(f))(x))
+    with pytest.raises(ValueError, match="tangent too"):
+        _materialize(pred, (x,), "differentiated", False)
 
 
 def test_stacked_fusion_barrier_is_an_identity_under_every_transformation():
@@ -182,7 +185,8 @@ def test_stacked_fusion_barrier_is_an_identity_under_every_transformation():
     x = jnp.linspace(-2.0, 2.0, 5)
     args = (x, x**2 + 1.0, 0.5 * x)
     plain = lambda *a: f(*a, None)  # noqa: E731
-    for how in ((True, False, None), (False, True, None), (True, True, None)):
+    for how in ((True, False, None), (False, True, None), (True, True, None),
+                ("differentiated", True, None)):  # fmt: skip
         g = lambda *a, h=how: f(*a, h)  # noqa: E731
         np.testing.assert_array_equal(g(*args), plain(*args))
         for i in range(3):
@@ -213,17 +217,18 @@ def test_stacked_fusion_barrier_is_an_identity_under_every_transformation():
     # vmap (the loop's case): the unbatched one's tangent must stay unbatched, as its primal is
     K = jnp.arange(3.0)
 
-    def h(a, k, barrier=True):
+    def h(a, k, barrier):
         def body(c, _):
-            c2, k2 = _materialize(pred, (c, k), False, True) if barrier else (c, k)
+            c2, k2 = _materialize(pred, (c, k), barrier, True) if barrier is not None else (c, k)
             return jnp.sin(c2) * k2[1] + k2[2], None
 
         return jax.lax.scan(jax.checkpoint(body), a, None, length=3)[0]
 
     dK = [jax.grad(lambda k, b=b: jax.vmap(lambda a: h(a, k, b))(x + 0.3).sum())(K)
-          for b in (True, False)]  # fmt: skip
-    assert np.all(dK[1][1:] != 0)
-    np.testing.assert_allclose(dK[0], dK[1], rtol=1e-15, atol=0)
+          for b in (None, False, "differentiated")]  # fmt: skip
+    assert np.all(dK[0][1:] != 0)
+    for d in dK[1:]:
+        np.testing.assert_allclose(d, dK[0], rtol=1e-15, atol=0)
     preds = jnp.array([True, True, True, True, True])
     batched = jax.vmap(lambda p, a, b, c: f(a, b, c, (True, True, p)))(preds, *args)
     np.testing.assert_array_equal(batched, plain(*args))
