@@ -59,6 +59,7 @@ os.environ["XLA_FLAGS"] = _xla_flags(sys.argv)
 import argparse  # noqa: E402
 import dataclasses  # noqa: E402
 import datetime  # noqa: E402
+import functools  # noqa: E402
 import pathlib  # noqa: E402
 import platform  # noqa: E402
 import time  # noqa: E402
@@ -93,6 +94,19 @@ def perturbed_plants(batch: int, seed: int = 0, spread: float = 0.1) -> dict[str
     if batch == 1:  # batch 1 is the nominal scenario (checked against the published curves)
         out = {k: np.full(1, v, dtype=float) for k, v in nominal.items()}
     return out
+
+
+def best_times(fns, repeats: int) -> list[float]:
+    """The best of ``repeats`` wall times of each function, the calls interleaved (f, g, f, g,
+    ...) so that a slow spell of the machine falls on all of them alike: the ratios this
+    benchmark reports are taken between such pairs."""
+    best = [np.inf] * len(fns)
+    for _ in range(repeats):
+        for i, fn in enumerate(fns):
+            t0 = time.perf_counter()
+            jax.block_until_ready(fn())
+            best[i] = min(best[i], time.perf_counter() - t0)
+    return best
 
 
 def best_time(fn, repeats: int) -> float:
@@ -153,6 +167,18 @@ class JaxBench:
         """Summed ISE of the batch as a function of the controller gains (k1, k2)."""
         gains = dataclasses.replace(self.gains, k1=k12[0], k2=k12[1])
         return jnp.sum(jax.vmap(lambda p: self._metrics(p, gains)["ise"])(plant))
+
+    def ise_of(self, plant, theta, names):
+        """Summed ISE of the batch as a function of the parameters ``names`` ((group, field)
+        pairs, group one of plant, model, observer, controller), set to ``theta``."""
+
+        def one(p):
+            g = dict(plant=p, model=self.model, observer=self.observer, controller=self.gains)
+            for (group, field), x in zip(names, theta, strict=True):
+                g[group] = dataclasses.replace(g[group], **{field: x})
+            return self._metrics(g["plant"], g["controller"], g["model"], g["observer"])["ise"]
+
+        return jnp.sum(jax.vmap(one)(plant))
 
     def ise_every(self, plant, model, observer, gains):
         """Summed ISE of the batch as a function of every parameter of the loop."""
@@ -220,12 +246,22 @@ GRAD_VARIANTS = {  # label: SimSettings keywords of the reverse pass
 }
 
 
+GRAD_SUBSETS = {  # label: the parameters of a batch-1 gradient, (group, field) pairs
+    "theta": [("observer", "theta")],
+    "tuning gains k1 k2 L1 M1 L2 M2 theta": [("controller", n) for n in
+                                             ("k1", "k2", "L1", "M1", "L2", "M2")]
+    + [("observer", "theta")],
+    "the true plant's 9 physical parameters": [("plant", n) for n in pj.params.PHYSICAL_NAMES],
+}  # fmt: skip
+
+
 def bench_grad(t_end, batches, repeats, log):
     """Cost of value_and_grad of the (summed) ISE w.r.t. (k1, k2) relative to the forward ISE,
     for each reverse-mode variant of ``GRAD_VARIANTS`` (the forward is the same plain
     simulation), and of the default w.r.t. every parameter of the loop (plant, model, observer,
     controller)."""
     out = []
+    grad_repeats = max(repeats, 5)
     fwd = jax.jit(JaxBench(t_end, jnp.float64).ise_loss)
     for B, variant in [(B, v) for v in GRAD_VARIANTS for B in batches]:
         bench = JaxBench(t_end, jnp.float64, **GRAD_VARIANTS[variant])
@@ -234,8 +270,8 @@ def bench_grad(t_end, batches, repeats, log):
         plant = bench.plant(perturbed_plants(B), device=jax.devices()[0])
         jax.block_until_ready(fwd(plant, k12))
         value, grad = jax.block_until_ready(vg(plant, k12))
-        t_f = best_time(lambda p=plant, k=k12: fwd(p, k), repeats)
-        t_g = best_time(lambda p=plant, k=k12, g=vg: g(p, k), repeats)
+        t_f, t_g = best_times([lambda p=plant, k=k12: fwd(p, k),
+                               lambda p=plant, k=k12, g=vg: g(p, k)], grad_repeats)  # fmt: skip
         eps = 1e-4 * np.asarray(k12)
         fd = [(float(fwd(plant, k12.at[i].add(eps[i]))) - float(fwd(plant, k12.at[i].add(-eps[i]))))
               / (2 * eps[i]) for i in range(2)]  # fmt: skip
@@ -253,12 +289,27 @@ def bench_grad(t_end, batches, repeats, log):
         jax.block_until_ready(fwd(plant, k12))
         value, grad = jax.block_until_ready(vg(*args))
         n_leaves = sum(leaf.size for leaf in jax.tree.leaves(grad))
-        t_f = best_time(lambda p=plant, k=k12: fwd(p, k), repeats)
-        t_g = best_time(lambda a=args: vg(*a), repeats)
+        t_f, t_g = best_times([lambda p=plant, k=k12: fwd(p, k), lambda a=args: vg(*a)],
+                              grad_repeats)  # fmt: skip
         out.append(dict(batch=B, variant="default, every parameter", settings={}, t_end=t_end,
                         forward_s=t_f, value_and_grad_s=t_g, ratio=t_g / t_f, loss=float(value),
                         n_gradient_entries=n_leaves))  # fmt: skip
         log(f"  grad B={B} default, every parameter ({n_leaves} numbers): forward {t_f * 1e3:.1f} ms, "
+            f"value_and_grad {t_g * 1e3:.1f} ms, ratio {t_g / t_f:.2f}")  # fmt: skip
+    plant = bench.plant(perturbed_plants(1), device=jax.devices()[0])
+    k12 = jnp.array([float(bench.gains.k1), float(bench.gains.k2)])
+    for label, names in GRAD_SUBSETS.items():
+        groups = dict(plant=jax.tree.map(lambda a: a[0], plant), model=bench.model,
+                      observer=bench.observer, controller=bench.gains)  # fmt: skip
+        theta = jnp.array([getattr(groups[g], f) for g, f in names])
+        vg = jax.jit(jax.value_and_grad(functools.partial(bench.ise_of, names=tuple(names)), 1))
+        jax.block_until_ready((fwd(plant, k12), vg(plant, theta)))
+        t_f, t_g = best_times([lambda p=plant, k=k12: fwd(p, k),
+                               lambda p=plant, th=theta, g=vg: g(p, th)], grad_repeats)  # fmt: skip
+        out.append(dict(batch=1, variant=f"default, {label}", settings={}, t_end=t_end,
+                        forward_s=t_f, value_and_grad_s=t_g, ratio=t_g / t_f,
+                        n_gradient_entries=len(names)))  # fmt: skip
+        log(f"  grad B=1 default, {label} ({len(names)} numbers): forward {t_f * 1e3:.1f} ms, "
             f"value_and_grad {t_g * 1e3:.1f} ms, ratio {t_g / t_f:.2f}")  # fmt: skip
     return out
 
