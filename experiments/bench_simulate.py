@@ -259,7 +259,10 @@ def bench_grad(t_end, batches, repeats, log):
     """Cost of value_and_grad of the (summed) ISE w.r.t. (k1, k2) relative to the forward ISE,
     for each reverse-mode variant of ``GRAD_VARIANTS`` (the forward is the same plain
     simulation), and of the default w.r.t. every parameter of the loop (plant, model, observer,
-    controller)."""
+    controller) and w.r.t. each set of ``GRAD_SUBSETS`` at batch 1. Each ratio divides by the
+    forward pass of the same function with the same arguments traced (the parameters that are
+    not differentiated are constants that XLA folds into the loop); the every-parameter rows
+    also give the ratio to the (k1, k2) forward."""
     out = []
     grad_repeats = max(repeats, 5)
     fwd = jax.jit(JaxBench(t_end, jnp.float64).ise_loss)
@@ -281,30 +284,33 @@ def bench_grad(t_end, batches, repeats, log):
         log(f"  grad B={B} {variant}: forward {t_f * 1e3:.1f} ms, value_and_grad {t_g * 1e3:.1f} ms, "
             f"ratio {t_g / t_f:.2f}; grad {np.asarray(grad)} vs central FD {np.asarray(fd)}")  # fmt: skip
     bench = JaxBench(t_end, jnp.float64)
+    every = jax.jit(bench.ise_every)
     vg = jax.jit(jax.value_and_grad(bench.ise_every, argnums=(0, 1, 2, 3)))
     for B in batches:
         plant = bench.plant(perturbed_plants(B), device=jax.devices()[0])
         args = (plant, bench.model, bench.observer, bench.gains)
         k12 = jnp.array([float(bench.gains.k1), float(bench.gains.k2)])
-        jax.block_until_ready(fwd(plant, k12))
         value, grad = jax.block_until_ready(vg(*args))
+        jax.block_until_ready((fwd(plant, k12), every(*args)))
         n_leaves = sum(leaf.size for leaf in jax.tree.leaves(grad))
-        t_f, t_g = best_times([lambda p=plant, k=k12: fwd(p, k), lambda a=args: vg(*a)],
-                              grad_repeats)  # fmt: skip
+        t_f, t_p, t_g = best_times([lambda a=args: every(*a), lambda p=plant, k=k12: fwd(p, k),
+                                    lambda a=args: vg(*a)], grad_repeats)  # fmt: skip
         out.append(dict(batch=B, variant="default, every parameter", settings={}, t_end=t_end,
                         forward_s=t_f, value_and_grad_s=t_g, ratio=t_g / t_f, loss=float(value),
+                        forward_k12_s=t_p, ratio_vs_k12_forward=t_g / t_p,
                         n_gradient_entries=n_leaves))  # fmt: skip
-        log(f"  grad B={B} default, every parameter ({n_leaves} numbers): forward {t_f * 1e3:.1f} ms, "
-            f"value_and_grad {t_g * 1e3:.1f} ms, ratio {t_g / t_f:.2f}")  # fmt: skip
+        log(f"  grad B={B} default, every parameter ({n_leaves} numbers): forward {t_f * 1e3:.1f} ms "
+            f"(every parameter traced; {t_p * 1e3:.1f} ms with only k1, k2), value_and_grad "
+            f"{t_g * 1e3:.1f} ms, ratio {t_g / t_f:.2f} ({t_g / t_p:.2f})")  # fmt: skip
     plant = bench.plant(perturbed_plants(1), device=jax.devices()[0])
-    k12 = jnp.array([float(bench.gains.k1), float(bench.gains.k2)])
     for label, names in GRAD_SUBSETS.items():
         groups = dict(plant=jax.tree.map(lambda a: a[0], plant), model=bench.model,
                       observer=bench.observer, controller=bench.gains)  # fmt: skip
         theta = jnp.array([getattr(groups[g], f) for g, f in names])
-        vg = jax.jit(jax.value_and_grad(functools.partial(bench.ise_of, names=tuple(names)), 1))
-        jax.block_until_ready((fwd(plant, k12), vg(plant, theta)))
-        t_f, t_g = best_times([lambda p=plant, k=k12: fwd(p, k),
+        loss = functools.partial(bench.ise_of, names=tuple(names))
+        f, vg = jax.jit(loss), jax.jit(jax.value_and_grad(loss, 1))
+        jax.block_until_ready((f(plant, theta), vg(plant, theta)))
+        t_f, t_g = best_times([lambda p=plant, th=theta, f=f: f(p, th),
                                lambda p=plant, th=theta, g=vg: g(p, th)], grad_repeats)  # fmt: skip
         out.append(dict(batch=1, variant=f"default, {label}", settings={}, t_end=t_end,
                         forward_s=t_f, value_and_grad_s=t_g, ratio=t_g / t_f,
