@@ -319,13 +319,13 @@ def _materialize(pred: Array, x, primal: bool | str = True, tangent: bool = True
     if primal == "differentiated":
         if not tangent:
             raise ValueError("primal='differentiated' bars the tangent too")
-        return _identity_barred_when_differentiated(x, pred)
+        return _identity_barred_tangent(x, pred, True)
     if primal and tangent:
         return _fusion_barrier(x, pred)
     if primal:
         return _identity_plain_tangent(x, pred)
     if tangent:
-        return _identity_barred_tangent(x, pred)
+        return _identity_barred_tangent(x, pred, False)
     return x
 
 
@@ -405,26 +405,17 @@ def _identity_plain_tangent_jvp(primals, tangents):
     return _fusion_barrier(x, pred), dx
 
 
-@jax.custom_jvp
-def _identity_barred_tangent(x, pred):
+@functools.partial(jax.custom_jvp, nondiff_argnums=(2,))
+def _identity_barred_tangent(x, pred, bar_primal: bool):
+    """``x``; differentiated, the tangent passes the barrier, and the primal too if
+    ``bar_primal``."""
     return x
 
 
 @_identity_barred_tangent.defjvp
-def _identity_barred_tangent_jvp(primals, tangents):
+def _identity_barred_tangent_jvp(bar_primal, primals, tangents):
     (x, pred), (dx, _) = primals, tangents
-    return x, _fusion_barrier(dx, pred)
-
-
-@jax.custom_jvp
-def _identity_barred_when_differentiated(x, pred):
-    return x
-
-
-@_identity_barred_when_differentiated.defjvp
-def _identity_barred_when_differentiated_jvp(primals, tangents):
-    (x, pred), (dx, _) = primals, tangents
-    return _fusion_barrier(x, pred), _fusion_barrier(dx, pred)
+    return (_fusion_barrier(x, pred) if bar_primal else x), _fusion_barrier(dx, pred)
 
 
 def _measurement(carry: LoopCarry, delay, settings: SimSettings):

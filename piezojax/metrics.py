@@ -15,14 +15,9 @@ from jax import Array
 from .closed_loop import Trajectory
 
 
-def trapezoid(y: Array, t: Array) -> Array:
-    """$\\int y\\,dt$ by the trapezoidal rule along the last axis."""
-    return jnp.sum(0.5 * (y[..., 1:] + y[..., :-1]) * jnp.diff(t, axis=-1), axis=-1)
-
-
-def trapezoid_weights(t: Array) -> Array:
-    """$w$ with $\\sum_i w_i y_i$ = ``trapezoid(y, t)``: half the step on either side of each
-    sample (1-D ``t``)."""
+def _trapezoid_weights(t: Array) -> Array:
+    """$w$ with $\\sum_i w_i y_i$ the trapezoidal rule's $\\int y\\,dt$ on the grid ``t``
+    (1-D): half the step on either side of each sample."""
     dt = jnp.diff(t)
     zero = jnp.zeros((1,), dt.dtype)
     return 0.5 * (jnp.concatenate([zero, dt]) + jnp.concatenate([dt, zero]))
@@ -31,7 +26,7 @@ def trapezoid_weights(t: Array) -> Array:
 def _terms(x: dict, l, after: float) -> dict:
     """Each reduced metric as ``(kind, summand)`` over the samples (1-D signals ``x``)."""
     t, e, u = x["t"], x["e"], x["u"]
-    w = trapezoid_weights(t)
+    w = _trapezoid_weights(t)
     ae = jnp.abs(e)
     late = t >= after - 1e-9
     inf = jnp.full_like(t, jnp.inf)
