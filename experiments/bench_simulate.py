@@ -303,9 +303,9 @@ def bench_grad(t_end, batches, repeats, log):
             f"(every parameter traced; {t_p * 1e3:.1f} ms with only k1, k2), value_and_grad "
             f"{t_g * 1e3:.1f} ms, ratio {t_g / t_f:.2f} ({t_g / t_p:.2f})")  # fmt: skip
     plant = bench.plant(perturbed_plants(1), device=jax.devices()[0])
+    groups = dict(plant=jax.tree.map(lambda a: a[0], plant), model=bench.model,
+                  observer=bench.observer, controller=bench.gains)  # fmt: skip
     for label, names in GRAD_SUBSETS.items():
-        groups = dict(plant=jax.tree.map(lambda a: a[0], plant), model=bench.model,
-                      observer=bench.observer, controller=bench.gains)  # fmt: skip
         theta = jnp.array([getattr(groups[g], f) for g, f in names])
         loss = functools.partial(bench.ise_of, names=tuple(names))
         f, vg = jax.jit(loss), jax.jit(jax.value_and_grad(loss, 1))
