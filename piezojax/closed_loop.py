@@ -41,7 +41,7 @@ from jax import Array
 from jax.extend.core import Primitive
 from jax.interpreters import ad, batching, mlir
 
-from . import nonsmooth
+from . import nonsmooth, sensitivity
 from ._pytree import pytree_dataclass
 from .controllers import ControllerGains, control_law
 from .integrate import rk_step, tableau
@@ -80,7 +80,15 @@ class SimSettings:
     (SPEC §3), "voltage" from the voltage u as the equations say (the sampled mode always does).
     ``max_delay`` (integer >= 0) the longest sensor delay, in sample periods ``period``, that a
     step can be asked for (input ``"delay"``): the length of the carry's buffer of past measured
-    forces (0: no buffer, today's loop exactly).
+    forces (0: no buffer, today's loop exactly). ``forward_sensitivity_max`` (integer >= 0,
+    default 4): a derivative of ``simulate`` with respect to at most this many input scalars
+    (counted per simulation, inside ``vmap``) is computed by forward sensitivities, one forward
+    pass that carries one tangent per scalar, and reverse mode transposes only the resulting
+    Jacobian of the returned signals (``piezojax.sensitivity``; on XLA:CPU 1.4-2x cheaper than
+    the reverse pass for one to four scalars, measured in ``experiments/bench_simulate.py``); a
+    gradient then holds (saved signals) x (scalars) numbers per step instead of the reverse
+    pass's ~32. More scalars, ``checkpoint=True`` (which bounds the memory) or 0 use the reverse
+    pass.
     """
 
     t_end: float = 10.0
@@ -95,12 +103,14 @@ class SimSettings:
     save: tuple[str, ...] | None = None
     wiring: str = "published"
     max_delay: int = 0
+    forward_sensitivity_max: int = 4
 
     def __post_init__(self):
-        d = self.max_delay
-        if isinstance(d, bool) or not isinstance(d, (int, np.integer)) or d < 0:
-            raise ValueError(f"simulation.max_delay must be an integer >= 0, got {d!r}")
-        object.__setattr__(self, "max_delay", int(d))
+        for name in ("max_delay", "forward_sensitivity_max"):
+            d = getattr(self, name)
+            if isinstance(d, bool) or not isinstance(d, (int, np.integer)) or d < 0:
+                raise ValueError(f"simulation.{name} must be an integer >= 0, got {d!r}")
+            object.__setattr__(self, name, int(d))
         if self.mode not in MODES:
             raise ValueError(f"simulation.mode must be one of {MODES}, got {self.mode!r}")
         tableau(self.method)
@@ -606,6 +616,18 @@ def _shift(carry: LoopCarry, keep) -> Array:
 @jax.jit(static_argnames=("settings",))
 def _simulate(params: LoopParams, scenario: Scenario, settings: SimSettings, noise,
               delay=None) -> Trajectory:  # fmt: skip
+    run = functools.partial(_run, settings=settings)
+    if settings.checkpoint or settings.forward_sensitivity_max == 0:
+        return run(params, scenario, noise, delay)
+    # Forward mode wants the stage derivatives' tangents barred and has no use for the
+    # rematerialisation (what remat_step=False places; the values are the same).
+    forward = functools.partial(_run, settings=settings.replace(remat_step=False))
+    run = sensitivity.forward_sensitive(run, settings.forward_sensitivity_max, forward)
+    return run(params, scenario, noise, delay)
+
+
+def _run(params: LoopParams, scenario: Scenario, noise, delay,
+         settings: SimSettings) -> Trajectory:  # fmt: skip
     dtype = jnp.result_type(params.plant.p, scenario.f0)
     model = prepare(params)
     carry = init(params, scenario, settings)

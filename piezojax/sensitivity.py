@@ -1,0 +1,102 @@
+r"""Forward sensitivities under reverse mode: ``jax.grad`` w.r.t. a few scalars in one forward pass.
+
+Reverse mode through the closed loop costs 3.6-5 forward passes on XLA:CPU whatever is
+differentiated (``experiments/bench_simulate.py``): the backward scan recomputes each step and
+writes every cotangent as its own small loop. Forward mode carries one tangent per input scalar
+alongside the state instead, and for a few scalars that is cheaper (the batch-1 loop's cost is
+the number of loops per step, not their width). ``forward_sensitive`` gives a function a custom
+JVP that, where at most ``max_scalars`` input scalars are perturbed, computes the Jacobian
+$J = \partial y / \partial \theta$ of every output with respect to them in its primal part (one
+``vmap`` of ``jax.jvp`` over the basis) and applies it as the linear map $J\,\dot\theta$;
+reverse mode then transposes only that product ($\bar\theta = J^\top \bar y$). This is the
+forward sensitivity analysis of ODE solvers (CVODES' "forward" against its "adjoint" method).
+With more perturbed scalars the rule is the plain JVP, so reverse mode is what it was.
+
+The derivatives are those of the function itself in either case (tested against the reverse
+pass to roundoff); the cost moves from the backward pass to the forward one, and the memory of
+a gradient becomes the Jacobian of the outputs (outputs × perturbed scalars) instead of the
+reverse pass's residuals. Forward mode (``jax.jvp``, ``jax.jacfwd``, Hessians) keeps working.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.custom_derivatives import SymbolicZero
+
+
+def _is_zero(t) -> bool:
+    return isinstance(t, SymbolicZero)
+
+
+def _inexact(x) -> bool:
+    return jnp.issubdtype(jnp.result_type(x), jnp.inexact)
+
+
+def _float0_zeros(x):
+    return np.zeros(np.shape(x), jax.dtypes.float0)
+
+
+def forward_sensitive(fun: Callable, max_scalars: int, sensitivity_fun: Callable | None = None):
+    """``fun(*args)`` with the custom JVP of the module docstring.
+
+    ``sensitivity_fun`` (same signature and values as ``fun``) is what the forward sensitivities
+    differentiate (the closed loop passes a variant whose fusion barriers suit forward mode);
+    ``fun`` gives the primal value and the plain JVP beyond ``max_scalars``.
+    """
+    sens = fun if sensitivity_fun is None else sensitivity_fun
+
+    @jax.custom_jvp
+    def wrapped(*args):
+        return fun(*args)
+
+    def rule(primals, tangents):
+        p_leaves, p_tree = jax.tree.flatten(primals)
+        t_leaves = jax.tree.leaves(tangents, is_leaf=_is_zero)
+        live = [i for i, (p, t) in enumerate(zip(p_leaves, t_leaves, strict=True))
+                if not _is_zero(t) and _inexact(p)]  # fmt: skip
+        n = sum(int(np.size(p_leaves[i])) for i in live)
+        if n == 0 or n > max_scalars:
+            dense = [(jnp.zeros_like(p) if _inexact(p) else _float0_zeros(p)) if _is_zero(t) else t
+                     for p, t in zip(p_leaves, t_leaves, strict=True)]  # fmt: skip
+            return jax.jvp(fun, primals, tuple(jax.tree.unflatten(p_tree, dense)))
+        shapes = [np.shape(p_leaves[i]) for i in live]
+        bounds = np.cumsum([0] + [int(np.prod(s)) for s in shapes])
+        dtype = jnp.result_type(*(p_leaves[i] for i in live))
+        theta = jnp.concatenate([jnp.ravel(p_leaves[i]).astype(dtype) for i in live])
+        t_vec = jnp.concatenate([jnp.ravel(t_leaves[i]).astype(dtype) for i in live])
+
+        structure = []
+
+        def at(th):
+            leaves = list(p_leaves)
+            for k, i in enumerate(live):
+                part = th[bounds[k] : bounds[k + 1]].reshape(shapes[k])
+                leaves[i] = part.astype(jnp.result_type(p_leaves[i]))
+            out = sens(*jax.tree.unflatten(p_tree, leaves))
+            o_leaves, o_tree = jax.tree.flatten(out)
+            structure[:] = [o_tree, [_inexact(o) for o in o_leaves]]
+            return [o for o in o_leaves if _inexact(o)], [o for o in o_leaves if not _inexact(o)]
+
+        def column(t):
+            return jax.jvp(at, (theta,), (t,), has_aux=True)
+
+        basis = jnp.eye(n, dtype=dtype)
+        floats, jac, others = jax.vmap(column, out_axes=(None, -1, None))(basis)
+        o_tree, is_float = structure
+        # the outputs of the sensitivity pass (equal to fun's: its barriers are identities)
+        values, rest = iter(floats), iter(others)
+        out = [next(values) if f else next(rest) for f in is_float]
+        dots = iter(jnp.tensordot(J, t_vec, axes=1).astype(y.dtype)
+                    for J, y in zip(jac, floats, strict=True))  # fmt: skip
+        dout = [next(dots) if f else _float0_zeros(o) for f, o in zip(is_float, out, strict=True)]
+        return jax.tree.unflatten(o_tree, out), jax.tree.unflatten(o_tree, dout)
+
+    wrapped.defjvp(rule, symbolic_zeros=True)
+    return wrapped
+
+
+__all__ = ["forward_sensitive"]

@@ -1,0 +1,159 @@
+"""Forward sensitivities under reverse mode (``piezojax.sensitivity``, the default of
+``simulate`` for gradients w.r.t. at most ``SimSettings.forward_sensitivity_max`` scalars): the
+same derivatives as the reverse pass in every transformation, and the switch at the threshold."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from piezojax import (
+    ControllerGains,
+    LoopParams,
+    PaperDisturbance,
+    Scenario,
+    SimSettings,
+    Squdel,
+    parameter_set,
+    simulate,
+    trajectory_metrics,
+)
+from piezojax.sensitivity import forward_sensitive
+
+
+def _toy(x, c, n):
+    """A scan with a float and an int output: sum_k sin(x_k * c) over 5 steps, and n + 5."""
+
+    def body(s, _):
+        return (s[0] + jnp.sum(jnp.sin(x * c * (s[1] + 1))), s[1] + 1), s[0]
+
+    (total, count), trace = jax.lax.scan(body, (jnp.zeros((), x.dtype), n), None, length=5)
+    return dict(total=total, trace=trace, count=count)
+
+
+def _wrapped(max_scalars, seen):
+    def sens(*args):
+        seen.append(len(jax.tree.leaves(args)))  # traced once per use of the forward rule
+        return _toy(*args)
+
+    return forward_sensitive(_toy, max_scalars, sens)
+
+
+@pytest.mark.parametrize("n_x", [1, 3, 4])
+def test_toy_gradients_equal_reverse_mode_at_the_threshold(n_x):
+    """x has n_x scalars, c one more: the rule uses forward sensitivities while the perturbed
+    count is <= 4 (x alone, or x and c up to 4) and the plain JVP beyond, with the same
+    gradient either way, also through the float output that is a whole trace."""
+    x = jnp.linspace(0.3, 0.9, n_x)
+    c = jnp.asarray(1.7)
+    n = jnp.asarray(2, jnp.int32)
+
+    def loss(f, x, c):
+        out = f(x, c, n)
+        return out["total"] + 0.5 * jnp.sum(out["trace"] ** 2)
+
+    for argnums, count in (((0,), n_x), ((0, 1), n_x + 1)):
+        seen = []
+        got = jax.grad(loss, argnums=tuple(a + 1 for a in argnums))(_wrapped(4, seen), x, c)
+        want = jax.grad(loss, argnums=tuple(a + 1 for a in argnums))(_toy, x, c)
+        for g, w in zip(got, want, strict=True):
+            np.testing.assert_allclose(g, w, rtol=1e-12, atol=0)
+            assert np.all(np.asarray(w) != 0)
+        assert bool(seen) == (count <= 4), (count, seen)
+
+
+def test_toy_forward_mode_vmap_and_hessian():
+    """jvp, jacfwd, vmap of grad and the Hessian through the wrapped function equal those of the
+    plain one; the int output's tangent is float0 and its value unchanged."""
+    x = jnp.asarray([0.4, 0.7])
+    c = jnp.asarray(1.3)
+    n = jnp.asarray(1, jnp.int32)
+    f = _wrapped(4, [])
+    out, dout = jax.jvp(lambda x: f(x, c, n), (x,), (jnp.asarray([1.0, -2.0]),))
+    ref, dref = jax.jvp(lambda x: _toy(x, c, n), (x,), (jnp.asarray([1.0, -2.0]),))
+    assert int(out["count"]) == int(ref["count"]) == 6
+    assert dout["count"].dtype == jax.dtypes.float0
+    for k in ("total", "trace"):
+        np.testing.assert_allclose(out[k], ref[k], rtol=1e-13)
+        np.testing.assert_allclose(dout[k], dref[k], rtol=1e-12)
+
+    def loss(g, x):
+        return g(x, c, n)["total"]
+
+    np.testing.assert_allclose(
+        jax.jacfwd(lambda x: loss(f, x))(x), jax.jacfwd(lambda x: loss(_toy, x))(x), rtol=1e-12
+    )
+    np.testing.assert_allclose(
+        jax.hessian(lambda x: loss(f, x))(x), jax.hessian(lambda x: loss(_toy, x))(x), rtol=1e-12
+    )
+    xs = jnp.stack([x, 1.1 * x, 0.9 * x])
+    batched = jax.vmap(jax.grad(lambda x: loss(f, x)))(xs)
+    loop = np.stack([jax.grad(lambda x: loss(_toy, x))(x) for x in xs])
+    np.testing.assert_allclose(batched, loop, rtol=1e-12)
+
+
+def _ise(theta, settings, names=("k1", "k2")):
+    gains = ControllerGains.create(**dict(zip(names, theta, strict=True)))
+    params = LoopParams.create(parameter_set(1), controller=gains)
+    sc = Scenario.create(Squdel.create(), PaperDisturbance.create(1.0))
+    traj = simulate(params, sc, settings)
+    return trajectory_metrics(traj, params.controller.l)["ise"]
+
+
+def test_closed_loop_gradient_equals_the_reverse_pass():
+    """grad of the ISE w.r.t. (k1, k2) over 2 s: forward sensitivities (the default) against
+    the reverse pass (``forward_sensitivity_max = 0``) and central differences; the same with
+    every signal saved, under vmap, and the Hessian."""
+    st = SimSettings(t_end=2.0)
+    rev = st.replace(forward_sensitivity_max=0)
+    x0 = jnp.asarray([120.0, 100.0])
+    grad_rev = jax.jit(jax.grad(lambda x: _ise(x, rev)))
+    g_fwd = jax.jit(jax.grad(lambda x: _ise(x, st)))(x0)
+    g_rev = grad_rev(x0)
+    # the same derivative of the same operations in another order: roundoff (measured ~1e-15)
+    np.testing.assert_allclose(g_fwd, g_rev, rtol=1e-11, atol=0)
+    h = 1e-6 * np.abs(np.asarray(x0))
+    fd = [(_ise(x0.at[i].add(h[i]), rev) - _ise(x0.at[i].add(-h[i]), rev)) / (2 * h[i])
+          for i in range(2)]  # fmt: skip
+    np.testing.assert_allclose(g_fwd, fd, rtol=1e-5)
+    xs = x0 * jnp.linspace(0.9, 1.1, 3)[:, None]
+    batched = jax.jit(jax.vmap(jax.grad(lambda x: _ise(x, st))))(xs)
+    loop = np.stack([grad_rev(x) for x in xs])
+    np.testing.assert_allclose(batched, loop, rtol=1e-11)
+    short = SimSettings(t_end=0.2)
+    np.testing.assert_allclose(
+        jax.jit(jax.hessian(lambda x: _ise(x, short)))(x0),
+        jax.jit(jax.hessian(lambda x: _ise(x, short.replace(forward_sensitivity_max=0))))(x0),
+        rtol=1e-10,
+    )
+
+
+def test_closed_loop_gradient_of_every_saved_signal_and_of_noise():
+    """A loss on every saved signal (the Jacobian of each one is applied), and a gradient
+    w.r.t. k1 and the noise sequence (202 scalars: past the threshold, the reverse pass)."""
+    st = SimSettings(t_end=0.2)
+    params = LoopParams.create(parameter_set(1))
+    sc = Scenario.create(Squdel.create(), PaperDisturbance.create(1.0))
+
+    def loss(k1, noise, settings):
+        p = dataclasses.replace(params, controller=dataclasses.replace(params.controller, k1=k1))
+        traj = simulate(p, sc, settings, noise=noise, check=False)
+        return sum(jnp.sum(jnp.sin(s)) for s in traj.signals.values())
+
+    noise = 1e-3 * jnp.cos(jnp.arange(st.n_steps + 1.0))
+    k1 = jnp.asarray(120.0)
+    for argnums in (0, (0, 1)):
+        got = jax.jit(jax.grad(loss, argnums), static_argnums=2)(k1, noise, st)
+        want = jax.jit(jax.grad(loss, argnums), static_argnums=2)(
+            k1, noise, st.replace(forward_sensitivity_max=0)
+        )
+        for g, w in zip(jax.tree.leaves(got), jax.tree.leaves(want), strict=True):
+            np.testing.assert_allclose(g, w, rtol=1e-10, atol=1e-12 * np.max(np.abs(w)))
+
+
+def test_forward_sensitivity_max_must_be_a_count():
+    for bad in (-1, 1.5, True):
+        with pytest.raises(ValueError, match="forward_sensitivity_max"):
+            SimSettings(forward_sensitivity_max=bad)
