@@ -387,10 +387,25 @@ def _barrier_batch(args, dims):
         xs = [batching.bdim_at_front(x, d, size) for x, d in zip(xs, x_dims, strict=True)]
         pred = batching.bdim_at_front(pred, pred_dim, size)
         return list(jax.vmap(lambda p, *a: _stacked_barrier(a, p))(pred, *xs)), [0] * len(xs)
-    # batched values with the batch axis in front; unbatched ones stay so (a custom JVP whose
-    # primal output is unbatched needs its tangent unbatched too)
-    xs = [x if d is None else jnp.moveaxis(x, d, 0) for x, d in zip(xs, x_dims, strict=True)]
-    return _stacked_barrier(xs, pred), [None if d is None else 0 for d in x_dims]
+    # Bound again on the batched values, so that an enclosing vmap reaches this rule too (the
+    # values are stacked where the barrier is lowered). Unbatched values stay so (a custom JVP
+    # whose primal output is unbatched needs its tangent unbatched too); a batched one gets its
+    # batch axis last where that is its longest axis, else first, so that the longest axis is
+    # the contiguous one: one vmap gives (batch,) values, stacked (k, batch); the forward
+    # sensitivities' tangents (a vmap inside the rule) under a batch vmap give (tangent,
+    # batch) instead of (batch, tangent) (value_and_grad w.r.t. k1, k2 at batch 64:
+    # 3.66 -> 2.75 forward passes).
+    moved, out_dims = [], []
+    for x, d in zip(xs, x_dims, strict=True):
+        if d is None:
+            moved.append(x)
+            out_dims.append(None)
+            continue
+        x = jnp.moveaxis(x, d, -1)
+        at = x.ndim - 1 if x.shape[-1] >= max(x.shape[:-1], default=0) else 0
+        moved.append(jnp.moveaxis(x, -1, at))
+        out_dims.append(at)
+    return _barrier_p.bind(*moved, pred), out_dims
 
 
 ad.primitive_jvps[_barrier_p] = _barrier_jvp
