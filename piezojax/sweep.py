@@ -34,6 +34,7 @@ The engine has three layers, each a pure function of pytrees:
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import time
 from collections.abc import Callable, Sequence
@@ -45,6 +46,7 @@ from jax import Array
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
+from . import sensitivity
 from ._pytree import replace
 from .closed_loop import LoopParams, Scenario, SimSettings, init, prepare, stage_inputs, step
 from .params import PHYSICAL_NAMES, PUBLISHED_FILE, TABLE_I
@@ -116,16 +118,33 @@ def online_metrics(
     ``soft_after`` [s] (to look past the initial transient). ``delay``: the sensor delay in
     sample periods (``closed_loop.step``; needs ``settings.max_delay`` >= it, clipped to it under
     tracing; ``None`` = 0). ``u_limit`` [V]: the voltage limit of ``voltage_excess`` (``None``:
-    no limit, 0). Differentiable; jit it with ``settings`` static."""
-    dtype = jnp.result_type(params.plant.A, scenario.f0)
+    no limit, 0). Differentiable (w.r.t. at most ``settings.forward_sensitivity_max`` scalars
+    by forward sensitivities, as ``simulate``; the Jacobian it keeps is metrics x scalars);
+    jit it with ``settings`` static."""
     s = settings.replace(save=_SAVE)
     N = s.n_steps
     B = block_length(N) if block is None else block
     if N % B:
         raise ValueError(f"block = {B} must divide n_steps = {N}")
-    model = prepare(params)
     if delay is not None:
         delay = jnp.asarray(delay, jnp.int32)
+    kw = dict(after=after, beta=beta, block=B, checkpoint=checkpoint, cap=cap,
+              soft_after=soft_after)  # fmt: skip
+    run = functools.partial(_online_metrics, settings=s, **kw)
+    if s.forward_sensitivity_max:
+        # forward mode wants what remat_step=False places (closed_loop._simulate)
+        forward = functools.partial(_online_metrics, settings=s.replace(remat_step=False), **kw)
+        run = sensitivity.forward_sensitive(run, s.forward_sensitivity_max, forward)
+    return run(params, scenario, noise_std, noise_key, delay, u_limit)
+
+
+def _online_metrics(params, scenario, noise_std, noise_key, delay, u_limit, *, settings, after,
+                    beta, block, checkpoint, cap, soft_after) -> dict[str, Array]:  # fmt: skip
+    """``online_metrics`` with its arguments checked and ``block`` chosen."""
+    dtype = jnp.result_type(params.plant.A, scenario.f0)
+    s, B = settings, block
+    N = s.n_steps
+    model = prepare(params)
     l = params.controller.l
     T = jnp.asarray(s.period, dtype)
 

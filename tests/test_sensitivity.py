@@ -157,3 +157,29 @@ def test_forward_sensitivity_max_must_be_a_count():
     for bad in (-1, 1.5, True):
         with pytest.raises(ValueError, match="forward_sensitivity_max"):
             SimSettings(forward_sensitivity_max=bad)
+
+
+def test_online_metrics_gradient_equals_the_reverse_pass():
+    """``sweep.online_metrics`` (noise, a voltage limit): the gradient of a mix of its metrics
+    w.r.t. (k1, theta) by forward sensitivities equals the reverse pass's."""
+    from piezojax.sweep import online_metrics
+
+    st = SimSettings(t_end=0.5)
+    sc = Scenario.create(Squdel.create(), PaperDisturbance.create(1.0))
+    key = jax.random.PRNGKey(3)
+
+    def loss(x, settings):
+        base = LoopParams.create(parameter_set(1))
+        p = dataclasses.replace(
+            base,
+            controller=dataclasses.replace(base.controller, k1=x[0]),
+            observer=dataclasses.replace(base.observer, theta=x[1]),
+        )
+        m = online_metrics(p, sc, settings, 1e-3, key, u_limit=5.0)
+        return m["ise"] + 1e-2 * m["ise_u_dot"] + m["soft_max_ratio"] + m["voltage_excess"]
+
+    x0 = jnp.asarray([120.0, 8.8])
+    got = jax.jit(jax.grad(loss), static_argnums=1)(x0, st)
+    want = jax.jit(jax.grad(loss), static_argnums=1)(x0, st.replace(forward_sensitivity_max=0))
+    assert np.all(np.asarray(want) != 0)
+    np.testing.assert_allclose(got, want, rtol=1e-10)
