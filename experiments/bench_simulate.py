@@ -19,9 +19,11 @@ grid are hoisted once. Measured in one run on this machine:
   by step (one solve per 1 ms step with the memories held);
 - piezojax's first-call compile time and the cost of ``jax.grad`` of the ISE with respect to the
   controller gains (k1, k2) relative to one forward simulation (batch 1, and batch 64 with a
-  summed loss), for the default reverse pass (each step rematerialised), stored residuals
-  (``remat_step=False``) and checkpointed blocks (``checkpoint=True``), and of the default
-  gradient with respect to every parameter of the loop.
+  summed loss), for the default (forward sensitivities, as for any gradient w.r.t. at most
+  ``SimSettings.forward_sensitivity_max`` scalars), the reverse pass (each step rematerialised),
+  stored residuals (``remat_step=False``) and checkpointed blocks (``checkpoint=True``), and of
+  the default gradient with respect to every parameter of the loop and to a few sets of
+  parameters at batch 1.
 
 Scenario-steps per second = batch × steps / wall time (best of ``--repeats``); it does not depend
 on the horizon, so the slow baselines run shorter horizons (stated in the table).
@@ -239,10 +241,11 @@ def bench_first_call(t_end, log):
     return dict(first_call_s=first, steady_s=steady, t_end=t_end, save="all signals")
 
 
-GRAD_VARIANTS = {  # label: SimSettings keywords of the reverse pass
-    "default": {},  # each step rematerialised (remat_step=True)
-    "stored residuals": dict(remat_step=False),
-    "checkpoint": dict(checkpoint=True),  # + blocks of sqrt(N) steps
+GRAD_VARIANTS = {  # label: SimSettings keywords of the gradient
+    "default": {},  # forward sensitivities for <= 4 scalars (k1, k2 are 2), else "reverse pass"
+    "reverse pass": dict(forward_sensitivity_max=0),  # each step rematerialised (remat_step)
+    "stored residuals": dict(remat_step=False, forward_sensitivity_max=0),
+    "checkpoint": dict(checkpoint=True),  # reverse pass + blocks of sqrt(N) steps
 }
 
 
@@ -257,12 +260,13 @@ GRAD_SUBSETS = {  # label: the parameters of a batch-1 gradient, (group, field) 
 
 def bench_grad(t_end, batches, repeats, log):
     """Cost of value_and_grad of the (summed) ISE w.r.t. (k1, k2) relative to the forward ISE,
-    for each reverse-mode variant of ``GRAD_VARIANTS`` (the forward is the same plain
-    simulation), and of the default w.r.t. every parameter of the loop (plant, model, observer,
-    controller) and w.r.t. each set of ``GRAD_SUBSETS`` at batch 1. Each ratio divides by the
-    forward pass of the same function with the same arguments traced (the parameters that are
-    not differentiated are constants that XLA folds into the loop); the every-parameter rows
-    also give the ratio to the (k1, k2) forward."""
+    for each variant of ``GRAD_VARIANTS`` (the forward is the same plain simulation), and of the
+    default w.r.t. every parameter of the loop (plant, model, observer, controller) and w.r.t.
+    each set of ``GRAD_SUBSETS`` at batch 1 (and by the reverse pass for the sets small enough
+    for forward sensitivities). Each ratio divides by the forward pass of the same function
+    with the same arguments traced (the parameters that are not differentiated are constants
+    that XLA folds into the loop); the every-parameter rows also give the ratio to the (k1, k2)
+    forward."""
     out = []
     grad_repeats = max(repeats, 5)
     fwd = jax.jit(JaxBench(t_end, jnp.float64).ise_loss)
@@ -305,17 +309,24 @@ def bench_grad(t_end, batches, repeats, log):
     plant = bench.plant(perturbed_plants(1), device=jax.devices()[0])
     groups = dict(plant=jax.tree.map(lambda a: a[0], plant), model=bench.model,
                   observer=bench.observer, controller=bench.gains)  # fmt: skip
-    for label, names in GRAD_SUBSETS.items():
+    subsets = [
+        (label, names, variant)
+        for label, names in GRAD_SUBSETS.items()
+        for variant in ("default", "reverse pass")
+        if variant == "default" or len(names) <= pj.SimSettings().forward_sensitivity_max
+    ]
+    for label, names, variant in subsets:
+        bench = JaxBench(t_end, jnp.float64, **GRAD_VARIANTS[variant])
         theta = jnp.array([getattr(groups[g], f) for g, f in names])
         loss = functools.partial(bench.ise_of, names=tuple(names))
         f, vg = jax.jit(loss), jax.jit(jax.value_and_grad(loss, 1))
         jax.block_until_ready((f(plant, theta), vg(plant, theta)))
         t_f, t_g = best_times([lambda p=plant, th=theta, f=f: f(p, th),
                                lambda p=plant, th=theta, g=vg: g(p, th)], grad_repeats)  # fmt: skip
-        out.append(dict(batch=1, variant=f"default, {label}", settings={}, t_end=t_end,
-                        forward_s=t_f, value_and_grad_s=t_g, ratio=t_g / t_f,
+        out.append(dict(batch=1, variant=f"{variant}, {label}", settings=GRAD_VARIANTS[variant],
+                        t_end=t_end, forward_s=t_f, value_and_grad_s=t_g, ratio=t_g / t_f,
                         n_gradient_entries=len(names)))  # fmt: skip
-        log(f"  grad B=1 default, {label} ({len(names)} numbers): forward {t_f * 1e3:.1f} ms, "
+        log(f"  grad B=1 {variant}, {label} ({len(names)} numbers): forward {t_f * 1e3:.1f} ms, "
             f"value_and_grad {t_g * 1e3:.1f} ms, ratio {t_g / t_f:.2f}")  # fmt: skip
     return out
 

@@ -84,8 +84,9 @@ class SimSettings:
     default 4): a derivative of ``simulate`` with respect to at most this many input scalars
     (counted per simulation, inside ``vmap``) is computed by forward sensitivities, one forward
     pass that carries one tangent per scalar, and reverse mode transposes only the resulting
-    Jacobian of the returned signals (``piezojax.sensitivity``; on XLA:CPU 1.4-2x cheaper than
-    the reverse pass for one to four scalars, measured in ``experiments/bench_simulate.py``); a
+    Jacobian of the returned signals (``piezojax.sensitivity``; on XLA:CPU 1.4-1.6x cheaper
+    than the reverse pass for one or two scalars, about even for four at batch 64, measured in
+    ``experiments/bench_simulate.py``); a
     gradient then holds (saved signals) x (scalars) numbers per step instead of the reverse
     pass's ~32. More scalars, ``checkpoint=True`` (which bounds the memory) or 0 use the reverse
     pass.
