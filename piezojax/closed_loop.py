@@ -632,14 +632,20 @@ def _shift(carry: LoopCarry, keep) -> Array:
 @jax.jit(static_argnames=("settings",))
 def _simulate(params: LoopParams, scenario: Scenario, settings: SimSettings, noise,
               delay=None) -> Trajectory:  # fmt: skip
-    run = functools.partial(_run, settings=settings)
+    return with_sensitivities(_run, settings)(params, scenario, noise, delay)
+
+
+def with_sensitivities(impl, settings: SimSettings, **kw):
+    """``partial(impl, settings=settings, **kw)``, differentiated by forward sensitivities with
+    respect to at most ``settings.forward_sensitivity_max`` scalars (``sensitivity``; not with
+    ``checkpoint``, whose point is the reverse pass's memory). Their forward program takes the
+    barrier placement of ``remat_step=False``: forward mode wants the stage derivatives'
+    tangents barred and has no use for the rematerialisation (the values are the same)."""
+    run = functools.partial(impl, settings=settings, **kw)
     if settings.checkpoint or settings.forward_sensitivity_max == 0:
-        return run(params, scenario, noise, delay)
-    # Forward mode wants the stage derivatives' tangents barred and has no use for the
-    # rematerialisation (what remat_step=False places; the values are the same).
-    forward = functools.partial(_run, settings=settings.replace(remat_step=False))
-    run = sensitivity.forward_sensitive(run, settings.forward_sensitivity_max, forward)
-    return run(params, scenario, noise, delay)
+        return run
+    forward = functools.partial(impl, settings=settings.replace(remat_step=False), **kw)
+    return sensitivity.forward_sensitive(run, settings.forward_sensitivity_max, forward)
 
 
 def _run(params: LoopParams, scenario: Scenario, noise, delay,

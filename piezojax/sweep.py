@@ -34,7 +34,6 @@ The engine has three layers, each a pure function of pytrees:
 from __future__ import annotations
 
 import dataclasses
-import functools
 import math
 import time
 from collections.abc import Callable, Sequence
@@ -46,9 +45,17 @@ from jax import Array
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
-from . import sensitivity
 from ._pytree import replace
-from .closed_loop import LoopParams, Scenario, SimSettings, init, prepare, stage_inputs, step
+from .closed_loop import (
+    LoopParams,
+    Scenario,
+    SimSettings,
+    init,
+    prepare,
+    stage_inputs,
+    step,
+    with_sensitivities,
+)
 from .params import PHYSICAL_NAMES, PUBLISHED_FILE, TABLE_I
 from .scenarios import (
     Draw,
@@ -130,11 +137,7 @@ def online_metrics(
         delay = jnp.asarray(delay, jnp.int32)
     kw = dict(after=after, beta=beta, block=B, checkpoint=checkpoint, cap=cap,
               soft_after=soft_after)  # fmt: skip
-    run = functools.partial(_online_metrics, settings=s, **kw)
-    if s.forward_sensitivity_max:
-        # forward mode wants what remat_step=False places (closed_loop._simulate)
-        forward = functools.partial(_online_metrics, settings=s.replace(remat_step=False), **kw)
-        run = sensitivity.forward_sensitive(run, s.forward_sensitivity_max, forward)
+    run = with_sensitivities(_online_metrics, s, **kw)
     return run(params, scenario, noise_std, noise_key, delay, u_limit)
 
 
