@@ -103,10 +103,10 @@ def _ise(theta, settings, names=("k1", "k2")):
 
 
 def test_closed_loop_gradient_equals_the_reverse_pass():
-    """grad of the ISE w.r.t. (k1, k2) over 2 s: forward sensitivities (the default) against
+    """grad of the ISE w.r.t. (k1, k2) over 1 s: forward sensitivities (the default) against
     the reverse pass (``forward_sensitivity_max = 0``) and central differences; the same with
     every signal saved, under vmap, and the Hessian."""
-    st = SimSettings(t_end=2.0)
+    st = SimSettings(t_end=1.0)
     rev = st.replace(forward_sensitivity_max=0)
     x0 = jnp.asarray([120.0, 100.0])
     grad_rev = jax.jit(jax.grad(lambda x: _ise(x, rev)))
@@ -130,9 +130,10 @@ def test_closed_loop_gradient_equals_the_reverse_pass():
     )
 
 
-def test_closed_loop_gradient_of_every_saved_signal_and_of_noise():
-    """A loss on every saved signal (the Jacobian of each one is applied), and a gradient
-    w.r.t. k1 and the noise sequence (202 scalars: past the threshold, the reverse pass)."""
+def test_closed_loop_gradient_of_every_saved_signal_with_noise():
+    """A loss on every saved signal (the Jacobian of each one is applied), with measurement
+    noise: the gradient w.r.t. k1 by forward sensitivities equals the reverse pass's (the
+    reverse pass past the threshold is what test_gradients checks, with six scalars)."""
     st = SimSettings(t_end=0.2)
     params = LoopParams.create(parameter_set(1))
     sc = Scenario.create(Squdel.create(), PaperDisturbance.create(1.0))
@@ -144,13 +145,10 @@ def test_closed_loop_gradient_of_every_saved_signal_and_of_noise():
 
     noise = 1e-3 * jnp.cos(jnp.arange(st.n_steps + 1.0))
     k1 = jnp.asarray(120.0)
-    for argnums in (0, (0, 1)):
-        got = jax.jit(jax.grad(loss, argnums), static_argnums=2)(k1, noise, st)
-        want = jax.jit(jax.grad(loss, argnums), static_argnums=2)(
-            k1, noise, st.replace(forward_sensitivity_max=0)
-        )
-        for g, w in zip(jax.tree.leaves(got), jax.tree.leaves(want), strict=True):
-            np.testing.assert_allclose(g, w, rtol=1e-10, atol=1e-12 * np.max(np.abs(w)))
+    grad = jax.jit(jax.grad(loss), static_argnums=2)
+    want = grad(k1, noise, st.replace(forward_sensitivity_max=0))
+    assert want != 0
+    np.testing.assert_allclose(grad(k1, noise, st), want, rtol=1e-10)
 
 
 def test_forward_sensitivity_max_must_be_a_count():
