@@ -86,10 +86,9 @@ class SimSettings:
     pass that carries one tangent per scalar, and reverse mode transposes only the resulting
     Jacobian of the returned signals (``piezojax.sensitivity``; on XLA:CPU 1.4-1.6x cheaper
     than the reverse pass for one or two scalars, about even for four at batch 64, measured in
-    ``experiments/bench_simulate.py``); a
-    gradient then holds (saved signals) x (scalars) numbers per step instead of the reverse
-    pass's ~32. More scalars, ``checkpoint=True`` (which bounds the memory) or 0 use the reverse
-    pass.
+    ``experiments/bench_simulate.py``); a gradient then holds (saved signals) x (scalars)
+    numbers per step instead of the reverse pass's ~32. More scalars, ``checkpoint=True``
+    (which bounds the memory) or 0 use the reverse pass.
     """
 
     t_end: float = 10.0

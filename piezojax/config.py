@@ -175,17 +175,12 @@ def parse_config(raw: dict) -> Config:
     for k in ("checkpoint", "remat_step"):
         if not isinstance(sim[k], bool):
             raise ConfigError(f"'simulation.{k}' must be true or false, got {sim[k]!r}")
-    fs_max = sim["forward_sensitivity_max"]
-    if isinstance(fs_max, bool) or not isinstance(fs_max, int) or fs_max < 0:
-        raise ConfigError(
-            f"'simulation.forward_sensitivity_max' must be an integer >= 0, got {fs_max!r}"
-        )
     try:
         settings = SimSettings(
             t_end=float(sim["t_end"]), dt=float(sim["dt"]), mode=sim["mode"], method=sim["method"],
             Ts=None if sim["Ts"] is None else float(sim["Ts"]), clip=float(sim["clip"]),
             checkpoint=sim["checkpoint"], remat_step=sim["remat_step"],
-            forward_sensitivity_max=fs_max,
+            forward_sensitivity_max=sim["forward_sensitivity_max"],
         )  # fmt: skip
     except ValueError as err:
         raise ConfigError(str(err)) from None
