@@ -10,7 +10,10 @@ $J = \partial y / \partial \theta$ of every output with respect to them in its p
 ``vmap`` of ``jax.jvp`` over the basis) and applies it as the linear map $J\,\dot\theta$;
 reverse mode then transposes only that product ($\bar\theta = J^\top \bar y$). This is the
 forward sensitivity analysis of ODE solvers (CVODES' "forward" against its "adjoint" method).
-With more perturbed scalars the rule is the plain JVP, so reverse mode is what it was.
+With more perturbed scalars the rule is the plain JVP, so reverse mode is what it was. The
+program of the sensitivity pass is traced once, and read before it runs for which outputs
+each perturbed leaf reaches: an output that none reaches gets a zero tangent, so that the
+tangents are batched under ``vmap`` only where the values are (``_dependencies``).
 
 The derivatives are those of the function itself in either case (tested against the reverse
 pass to roundoff); the cost moves from the backward pass to the forward one, and the memory of
@@ -26,6 +29,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jax.custom_derivatives import SymbolicZero
+from jax.extend.core import jaxpr_as_fun
+from jax.interpreters import partial_eval as pe
 
 
 def _is_zero(t) -> bool:
@@ -38,6 +43,34 @@ def _inexact(x) -> bool:
 
 def _float0_zeros(x):
     return np.zeros(np.shape(x), jax.dtypes.float0)
+
+
+def _dependencies(jaxpr, n_leaves: int, n_live: int, n_floats: int) -> list[list[int]]:
+    """For each float output of ``columns``' program, the perturbed leaves (their indices in
+    ``live``) whose basis block its Jacobian reads: the others' columns are structurally zero.
+
+    Needed beyond saving work: ``custom_jvp`` infers under ``vmap`` which outputs are batched
+    from the primal function alone (jax-ml/jax#16374), so a tangent must be batched only where
+    its primal is. An output that no batched parameter reaches (the time grid, a shared
+    reference) must get an unbatched zero tangent, not J @ (batched tangents) with J = 0."""
+    n_out = len(jaxpr.outvars)
+    deps = []
+    for j in range(n_floats):
+        used = [o == n_floats + j for o in range(n_out)]  # outputs: floats, jac, others
+        _, used_in = pe.dce_jaxpr(jaxpr, used)
+        deps.append([k for k in range(n_live) if used_in[n_leaves + k]])
+    return deps
+
+
+def _apply(J, y, deps: list[int], bounds, t_parts):
+    """J @ θ̇ over the blocks ``deps`` only; an unbatched zero where there are none."""
+    if not deps:
+        return jnp.zeros_like(y)
+    cols = np.concatenate([np.arange(bounds[k], bounds[k + 1]) for k in deps])
+    if len(cols) < J.shape[-1]:
+        J = J[..., cols]
+    t = jnp.concatenate([t_parts[k] for k in deps])
+    return jnp.tensordot(J, t, axes=1).astype(y.dtype)
 
 
 def forward_sensitive(fun: Callable, max_scalars: int, sensitivity_fun: Callable | None = None):
@@ -66,32 +99,41 @@ def forward_sensitive(fun: Callable, max_scalars: int, sensitivity_fun: Callable
         shapes = [np.shape(p_leaves[i]) for i in live]
         bounds = np.cumsum([0] + [int(np.prod(s)) for s in shapes])
         dtype = jnp.result_type(*(p_leaves[i] for i in live))
-        theta = jnp.concatenate([jnp.ravel(p_leaves[i]).astype(dtype) for i in live])
-        t_vec = jnp.concatenate([jnp.ravel(t_leaves[i]).astype(dtype) for i in live])
-
+        eye = jnp.eye(n, dtype=dtype)
+        # one basis block per perturbed leaf, so that which outputs depend on which leaf can be
+        # read off the program (``_dependencies``)
+        basis = [eye[:, bounds[k] : bounds[k + 1]].reshape((n, *shapes[k]))
+                 .astype(jnp.result_type(p_leaves[i])) for k, i in enumerate(live)]  # fmt: skip
         structure = []
 
-        def at(th):
-            leaves = list(p_leaves)
-            for k, i in enumerate(live):
-                part = th[bounds[k] : bounds[k + 1]].reshape(shapes[k])
-                leaves[i] = part.astype(jnp.result_type(p_leaves[i]))
-            out = sens(*jax.tree.unflatten(p_tree, leaves))
-            o_leaves, o_tree = jax.tree.flatten(out)
-            structure[:] = [o_tree, [_inexact(o) for o in o_leaves]]
-            return [o for o in o_leaves if _inexact(o)], [o for o in o_leaves if not _inexact(o)]
+        def columns(leaves, basis):
+            def at(*vals):
+                full = list(leaves)
+                for k, i in enumerate(live):
+                    full[i] = vals[k]
+                out = sens(*jax.tree.unflatten(p_tree, full))
+                o_leaves, o_tree = jax.tree.flatten(out)
+                structure[:] = [o_tree, [_inexact(o) for o in o_leaves]]
+                floats = [o for o in o_leaves if _inexact(o)]
+                return floats, [o for o in o_leaves if not _inexact(o)]
 
-        def column(t):
-            return jax.jvp(at, (theta,), (t,), has_aux=True)
+            def column(*ts):
+                return jax.jvp(at, tuple(leaves[i] for i in live), ts, has_aux=True)
 
-        basis = jnp.eye(n, dtype=dtype)
-        floats, jac, others = jax.vmap(column, out_axes=(None, -1, None))(basis)
+            return jax.vmap(column, out_axes=(None, -1, None))(*basis)
+
+        # Traced once: the program both gives the dependencies and is what runs.
+        closed, shape = jax.make_jaxpr(columns, return_shape=True)(p_leaves, basis)
+        flat = jaxpr_as_fun(closed)(*jax.tree.leaves((p_leaves, basis)))
+        floats, jac, others = jax.tree.unflatten(jax.tree.structure(shape), flat)
+        deps = _dependencies(closed.jaxpr, len(p_leaves), len(live), len(floats))
         o_tree, is_float = structure
         # the outputs of the sensitivity pass (equal to fun's: its barriers are identities)
         values, rest = iter(floats), iter(others)
         out = [next(values) if f else next(rest) for f in is_float]
-        dots = iter(jnp.tensordot(J, t_vec, axes=1).astype(y.dtype)
-                    for J, y in zip(jac, floats, strict=True))  # fmt: skip
+        t_parts = [jnp.ravel(t_leaves[i]).astype(dtype) for i in live]
+        dots = iter(_apply(J, y, d, bounds, t_parts)
+                    for J, y, d in zip(jac, floats, deps, strict=True))  # fmt: skip
         dout = [next(dots) if f else _float0_zeros(o) for f, o in zip(is_float, out, strict=True)]
         return jax.tree.unflatten(o_tree, out), jax.tree.unflatten(o_tree, dout)
 

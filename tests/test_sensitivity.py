@@ -24,13 +24,15 @@ from piezojax.sensitivity import forward_sensitive
 
 
 def _toy(x, c, n):
-    """A scan with a float and an int output: sum_k sin(x_k * c) over 5 steps, and n + 5."""
+    """A scan with float and int outputs: sum_k sin(x_k * c) over 5 steps, n + 5, and a time
+    grid that depends on neither x nor c."""
 
-    def body(s, _):
-        return (s[0] + jnp.sum(jnp.sin(x * c * (s[1] + 1))), s[1] + 1), s[0]
+    def body(s, t):
+        return (s[0] + jnp.sum(jnp.sin(x * c * (s[1] + 1))), s[1] + 1), (s[0], 0.1 * t)
 
-    (total, count), trace = jax.lax.scan(body, (jnp.zeros((), x.dtype), n), None, length=5)
-    return dict(total=total, trace=trace, count=count)
+    init = (jnp.zeros((), x.dtype), n)
+    (total, count), (trace, grid) = jax.lax.scan(body, init, jnp.arange(5.0, dtype=x.dtype))
+    return dict(total=total, trace=trace, count=count, grid=grid)
 
 
 def _wrapped(max_scalars, seen):
@@ -94,6 +96,36 @@ def test_toy_forward_mode_vmap_and_hessian():
     np.testing.assert_allclose(batched, loop, rtol=1e-12)
 
 
+def test_toy_batched_parameters_under_jit_and_vmap():
+    """Per-example parameters under vmap of a jitted function (vmap then batches the program,
+    custom_jvp inferring which outputs are batched from the primal alone): the grid, which no
+    parameter reaches, keeps its shape and gets a zero tangent; the rest equal the plain
+    function's."""
+    xs = jnp.asarray([[0.4, 0.7], [0.5, 0.6], [0.3, 0.9]])
+    cs = jnp.asarray([1.3, 1.1, 0.9])
+    n = jnp.asarray(1, jnp.int32)
+
+    def run(f):
+        return jax.vmap(jax.jit(f), in_axes=(0, 0, None))
+
+    tangents = (jnp.ones_like(xs), -jnp.ones_like(cs), np.zeros((), jax.dtypes.float0))
+    out, dout = jax.jvp(run(_wrapped(4, [])), (xs, cs, n), tangents)
+    ref, dref = jax.jvp(run(_toy), (xs, cs, n), tangents)
+    for k in ("total", "trace", "grid"):
+        assert out[k].shape == ref[k].shape, (k, out[k].shape, ref[k].shape)
+        np.testing.assert_allclose(out[k], ref[k], rtol=1e-13)
+        np.testing.assert_allclose(dout[k], dref[k], rtol=1e-12, atol=0)
+
+    def loss(f, xs, cs):
+        o = run(f)(xs, cs, n)
+        return jnp.sum(o["grid"] * o["trace"])
+
+    got = jax.grad(loss, (1, 2))(_wrapped(4, []), xs, cs)
+    want = jax.grad(loss, (1, 2))(_toy, xs, cs)
+    for g, w in zip(got, want, strict=True):
+        np.testing.assert_allclose(g, w, rtol=1e-12)
+
+
 def _ise(theta, settings, names=("k1", "k2")):
     gains = ControllerGains.create(**dict(zip(names, theta, strict=True)))
     params = LoopParams.create(parameter_set(1), controller=gains)
@@ -128,6 +160,33 @@ def test_closed_loop_gradient_equals_the_reverse_pass():
         jax.jit(jax.hessian(lambda x: _ise(x, short.replace(forward_sensitivity_max=0))))(x0),
         rtol=1e-10,
     )
+
+
+def test_closed_loop_gradient_with_batched_gains():
+    """Per-scenario (k1, k2) under vmap of a jitted simulation: t and f_ref, which no gain
+    reaches, keep their shape, and the ISE gradient (its trapezoid weights come from t) equals
+    the reverse pass's."""
+    params = LoopParams.create(parameter_set(1))
+    sc = Scenario.create(Squdel.create(), PaperDisturbance.create(1.0))
+    st = SimSettings(t_end=0.05, save=("t", "f_ref", "e", "u"))
+    ks = jnp.asarray([[120.0, 100.0], [130.0, 90.0]])
+
+    def traj(k, settings):
+        gains = dataclasses.replace(params.controller, k1=k[0], k2=k[1])
+        return simulate(dataclasses.replace(params, controller=gains), sc, settings, check=False)
+
+    def loss(ks, settings):
+        run = jax.vmap(jax.jit(traj, static_argnums=1), in_axes=(0, None))
+        return jnp.sum(jax.vmap(lambda t: trajectory_metrics(t, 0.6)["ise"])(run(ks, settings)))
+
+    rev = st.replace(forward_sensitivity_max=0)
+    out, dout = jax.jvp(lambda k: jax.vmap(traj, (0, None))(k, st), (ks,), (jnp.ones_like(ks),))
+    for name in st.save:
+        assert out.signals[name].shape == (2, st.n_steps + 1), name
+    assert not np.any(np.asarray(dout.signals["t"]))
+    want = jax.grad(loss)(ks, rev)
+    assert np.all(np.asarray(want) != 0)
+    np.testing.assert_allclose(jax.grad(loss)(ks, st), want, rtol=1e-11)
 
 
 def test_closed_loop_gradient_of_every_saved_signal_with_noise():
