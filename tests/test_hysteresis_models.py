@@ -257,14 +257,17 @@ def test_prandtl_ishlinskii_against_exact_plays_and_lag():
 
 def test_gbw_parameter_recovery():
     """Noise-free synthetic record of the generalized model (n = 1.6): the fit from a generic
-    guess (n = 1, the classical start) recovers n and the loop parameters."""
+    guess (n = 1, the classical start) recovers n and the loop parameters. With the default
+    four starts: from the guess alone Levenberg-Marquardt can settle in a local minimum (n =
+    0.27, NRMSE 1.1e-2, measured in float64 on a CPU without AVX-512, whose rounding differs;
+    the same start reached the truth on an AVX-512 machine)."""
     dt = 1e-3
     t = np.arange(0.0, 1.5, dt)
     u = 120 * np.sin(2 * OMEGA * t) * np.minimum(t / 0.25, 1.0)
     true = dict(BW, n=1.6, rho0=0.0, q0=0.0)
     y = predict(DISPLACEMENT_GBW, true, Record(t, u))
     specs = dict(k=ParamSpec("k", 0.1, scale=0.1), n=ParamSpec("n", 1.0, 0.25, 4.0))
-    opts = FitOptions(warm_start_steps=0, max_iterations=60, starts=1, progress=False)
+    opts = FitOptions(warm_start_steps=0, max_iterations=60, starts=4, progress=False)
     res = fit(DISPLACEMENT_GBW, [Record(t, u, y)], specs, opts)
     assert res.nrmse < 1e-7
     for name in ("n", "alpha2", "k", "a", "g", "B", "offset"):
