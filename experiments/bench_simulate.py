@@ -20,10 +20,11 @@ grid are hoisted once. Measured in one run on this machine:
 - piezojax's first-call compile time and the cost of ``jax.grad`` of the ISE with respect to the
   controller gains (k1, k2) relative to one forward simulation (batch 1, and batch 64 with a
   summed loss), for the default (forward sensitivities, as for any gradient w.r.t. at most
-  ``SimSettings.forward_sensitivity_max`` scalars), the reverse pass (each step rematerialised),
-  stored residuals (``remat_step=False``) and checkpointed blocks (``checkpoint=True``), and of
-  the default gradient with respect to every parameter of the loop and to a few sets of
-  parameters at batch 1.
+  ``SimSettings.forward_sensitivity_max`` scalars or scalars x batch at most
+  ``forward_sensitivity_width``), the reverse pass (each step rematerialised), stored
+  residuals (``remat_step=False``) and checkpointed blocks (``checkpoint=True``), and of the
+  default and the reverse pass with respect to every parameter of the loop (batch 1 and 64)
+  and to a few sets of parameters (batch 1).
 
 Scenario-steps per second = batch × steps / wall time (best of ``--repeats``); it does not depend
 on the horizon, so the slow baselines run shorter horizons (stated in the table).
@@ -241,10 +242,12 @@ def bench_first_call(t_end, log):
     return dict(first_call_s=first, steady_s=steady, t_end=t_end, save="all signals")
 
 
+REVERSE = dict(forward_sensitivity_max=0, forward_sensitivity_width=0)  # no forward sensitivities
 GRAD_VARIANTS = {  # label: SimSettings keywords of the gradient
-    "default": {},  # forward sensitivities for <= 4 scalars (k1, k2 are 2), else "reverse pass"
-    "reverse pass": dict(forward_sensitivity_max=0),  # each step rematerialised (remat_step)
-    "stored residuals": dict(remat_step=False, forward_sensitivity_max=0),
+    # forward sensitivities for <= 4 scalars (k1, k2 are 2) or scalars x batch <= 128
+    "default": {},
+    "reverse pass": REVERSE,  # each step rematerialised (remat_step)
+    "stored residuals": dict(remat_step=False, **REVERSE),
     "checkpoint": dict(checkpoint=True),  # reverse pass + blocks of sqrt(N) steps
 }
 
@@ -261,12 +264,11 @@ GRAD_SUBSETS = {  # label: the parameters of a batch-1 gradient, (group, field) 
 def bench_grad(t_end, batches, repeats, log):
     """Cost of value_and_grad of the (summed) ISE w.r.t. (k1, k2) relative to the forward ISE,
     for each variant of ``GRAD_VARIANTS`` (the forward is the same plain simulation), and of the
-    default w.r.t. every parameter of the loop (plant, model, observer, controller) and w.r.t.
-    each set of ``GRAD_SUBSETS`` at batch 1 (and by the reverse pass for the sets small enough
-    for forward sensitivities). Each ratio divides by the forward pass of the same function
-    with the same arguments traced (the parameters that are not differentiated are constants
-    that XLA folds into the loop); the every-parameter rows also give the ratio to the (k1, k2)
-    forward."""
+    default and the reverse pass w.r.t. every parameter of the loop (plant, model, observer,
+    controller) and w.r.t. each set of ``GRAD_SUBSETS`` at batch 1. Each ratio divides by the
+    forward pass of the same function with the same arguments traced (the parameters that are
+    not differentiated are constants that XLA folds into the loop); the every-parameter rows
+    also give the ratio to the (k1, k2) forward."""
     out = []
     grad_repeats = max(repeats, 5)
     fwd = jax.jit(JaxBench(t_end, jnp.float64).ise_loss)
@@ -287,10 +289,10 @@ def bench_grad(t_end, batches, repeats, log):
                         grad=np.asarray(grad).tolist(), grad_fd=fd))  # fmt: skip
         log(f"  grad B={B} {variant}: forward {t_f * 1e3:.1f} ms, value_and_grad {t_g * 1e3:.1f} ms, "
             f"ratio {t_g / t_f:.2f}; grad {np.asarray(grad)} vs central FD {np.asarray(fd)}")  # fmt: skip
-    bench = JaxBench(t_end, jnp.float64)
-    every = jax.jit(bench.ise_every)
-    vg = jax.jit(jax.value_and_grad(bench.ise_every, argnums=(0, 1, 2, 3)))
-    for B in batches:
+    every = jax.jit(JaxBench(t_end, jnp.float64).ise_every)
+    for B, variant in [(B, v) for B in batches for v in ("default", "reverse pass")]:
+        bench = JaxBench(t_end, jnp.float64, **GRAD_VARIANTS[variant])
+        vg = jax.jit(jax.value_and_grad(bench.ise_every, argnums=(0, 1, 2, 3)))
         plant = bench.plant(perturbed_plants(B), device=jax.devices()[0])
         args = (plant, bench.model, bench.observer, bench.gains)
         k12 = jnp.array([float(bench.gains.k1), float(bench.gains.k2)])
@@ -298,14 +300,15 @@ def bench_grad(t_end, batches, repeats, log):
         jax.block_until_ready((fwd(plant, k12), every(*args)))
         n_leaves = sum(leaf.size for leaf in jax.tree.leaves(grad))
         t_f, t_p, t_g = best_times([lambda a=args: every(*a), lambda p=plant, k=k12: fwd(p, k),
-                                    lambda a=args: vg(*a)], grad_repeats)  # fmt: skip
-        out.append(dict(batch=B, variant="default, every parameter", settings={}, t_end=t_end,
-                        forward_s=t_f, value_and_grad_s=t_g, ratio=t_g / t_f, loss=float(value),
+                                    lambda a=args, g=vg: g(*a)], grad_repeats)  # fmt: skip
+        out.append(dict(batch=B, variant=f"{variant}, every parameter",
+                        settings=GRAD_VARIANTS[variant], t_end=t_end, forward_s=t_f,
+                        value_and_grad_s=t_g, ratio=t_g / t_f, loss=float(value),
                         forward_k12_s=t_p, ratio_vs_k12_forward=t_g / t_p,
                         n_gradient_entries=n_leaves))  # fmt: skip
-        log(f"  grad B={B} default, every parameter ({n_leaves} numbers): forward {t_f * 1e3:.1f} ms "
-            f"(every parameter traced; {t_p * 1e3:.1f} ms with only k1, k2), value_and_grad "
-            f"{t_g * 1e3:.1f} ms, ratio {t_g / t_f:.2f} ({t_g / t_p:.2f})")  # fmt: skip
+        log(f"  grad B={B} {variant}, every parameter ({n_leaves} numbers): forward "
+            f"{t_f * 1e3:.1f} ms (every parameter traced; {t_p * 1e3:.1f} ms with only k1, k2), "
+            f"value_and_grad {t_g * 1e3:.1f} ms, ratio {t_g / t_f:.2f} ({t_g / t_p:.2f})")  # fmt: skip
     plant = bench.plant(perturbed_plants(1), device=jax.devices()[0])
     groups = dict(plant=jax.tree.map(lambda a: a[0], plant), model=bench.model,
                   observer=bench.observer, controller=bench.gains)  # fmt: skip
@@ -313,7 +316,6 @@ def bench_grad(t_end, batches, repeats, log):
         (label, names, variant)
         for label, names in GRAD_SUBSETS.items()
         for variant in ("default", "reverse pass")
-        if variant == "default" or len(names) <= pj.SimSettings().forward_sensitivity_max
     ]
     for label, names, variant in subsets:
         bench = JaxBench(t_end, jnp.float64, **GRAD_VARIANTS[variant])

@@ -87,8 +87,13 @@ class SimSettings:
     Jacobian of the returned signals (``piezojax.sensitivity``; on XLA:CPU 1.4-1.6x cheaper
     than the reverse pass for one or two scalars, about even for four at batch 64, measured in
     ``experiments/bench_simulate.py``); a gradient then holds (saved signals) x (scalars)
-    numbers per step instead of the reverse pass's ~32. More scalars, ``checkpoint=True``
-    (which bounds the memory) or 0 use the reverse pass.
+    numbers per step instead of the reverse pass's ~32. ``forward_sensitivity_width`` (integer
+    >= 0, default 128): more scalars than that still take forward sensitivities while
+    (scalars) x (batch) is at most this width and their Jacobian at most 2^24 numbers, the
+    batch being the product of the ``vmap`` sizes around ``simulate`` (a ``vmap`` of a
+    ``jit``-ed function that calls ``simulate`` is not seen: it counts as 1). At batch 1 the
+    gradient w.r.t. every parameter (33 scalars) costs so about half the reverse pass.
+    ``checkpoint=True`` (which bounds the memory), or both at 0, use the reverse pass.
     """
 
     t_end: float = 10.0
@@ -104,9 +109,10 @@ class SimSettings:
     wiring: str = "published"
     max_delay: int = 0
     forward_sensitivity_max: int = 4
+    forward_sensitivity_width: int = 128
 
     def __post_init__(self):
-        for name in ("max_delay", "forward_sensitivity_max"):
+        for name in ("max_delay", "forward_sensitivity_max", "forward_sensitivity_width"):
             d = getattr(self, name)
             if isinstance(d, bool) or not isinstance(d, (int, np.integer)) or d < 0:
                 raise ValueError(f"simulation.{name} must be an integer >= 0, got {d!r}")
@@ -628,23 +634,30 @@ def _shift(carry: LoopCarry, keep) -> Array:
     return jnp.where(keep, new, carry.ybuf)
 
 
-@jax.jit(static_argnames=("settings",))
 def _simulate(params: LoopParams, scenario: Scenario, settings: SimSettings, noise,
               delay=None) -> Trajectory:  # fmt: skip
-    return with_sensitivities(_run, settings)(params, scenario, noise, delay)
+    """The compiled loop (``_run_compiled``) inside the custom JVP of ``with_sensitivities``,
+    not the other way round, so that the JVP rule sees the ``vmap``-s around ``simulate``."""
+    return with_sensitivities(_run, settings, compiled=_run_compiled)(params, scenario, noise,
+                                                                       delay)  # fmt: skip
 
 
-def with_sensitivities(impl, settings: SimSettings, **kw):
-    """``partial(impl, settings=settings, **kw)``, differentiated by forward sensitivities with
-    respect to at most ``settings.forward_sensitivity_max`` scalars (``sensitivity``; not with
-    ``checkpoint``, whose point is the reverse pass's memory). Their forward program takes the
-    barrier placement of ``remat_step=False``: forward mode wants the stage derivatives'
-    tangents barred and has no use for the rematerialisation (the values are the same)."""
-    run = functools.partial(impl, settings=settings, **kw)
-    if settings.checkpoint or settings.forward_sensitivity_max == 0:
-        return run
+def with_sensitivities(impl, settings: SimSettings, compiled=None, **kw):
+    """``partial(compiled or impl, settings=settings, **kw)``, differentiated by forward
+    sensitivities for few enough scalars (``SimSettings.forward_sensitivity_max`` and
+    ``forward_sensitivity_width``; ``sensitivity``), else by the reverse pass through ``impl``
+    (always with ``checkpoint``, whose point is the reverse pass's memory). Their forward
+    program takes the barrier placement of ``remat_step=False``: forward mode wants the stage
+    derivatives' tangents barred and has no use for the rematerialisation (the values are the
+    same)."""
+    run = functools.partial(compiled or impl, settings=settings, **kw)
+    plain = functools.partial(impl, settings=settings, **kw)
     forward = functools.partial(impl, settings=settings.replace(remat_step=False), **kw)
-    return sensitivity.forward_sensitive(run, settings.forward_sensitivity_max, forward)
+    off = settings.checkpoint
+    return sensitivity.forward_sensitive(
+        run, 0 if off else settings.forward_sensitivity_max, forward,
+        width=0 if off else settings.forward_sensitivity_width, jvp_fun=plain,
+    )  # fmt: skip
 
 
 def _run(params: LoopParams, scenario: Scenario, noise, delay,
@@ -679,6 +692,9 @@ def _run(params: LoopParams, scenario: Scenario, noise, delay,
     _, last = body(carry, tail)
     signals = jax.tree.map(lambda a, b: jnp.concatenate([a, b[None]]), out, last)
     return Trajectory(signals=signals, nonfinite_step=carry.nonfinite_step)
+
+
+_run_compiled = jax.jit(_run, static_argnames=("settings",))
 
 
 def checkpoint_block(n_steps: int) -> int:

@@ -7,8 +7,8 @@ controller assume, default = the plant), ``[observer]`` (``theta l_o k_o`` or ``
 ``k_o``), ``[controller]`` (``kind feedback l k1 k2 L1 M1 L2 M2 k_p k_i beta alpha sign_eps``),
 ``[reference]`` and ``[disturbance]`` (``kind`` and that kind's keys), ``[initial]``
 (``f h f_hat h_hat delta_hat allow_outside_barrier``), ``[simulation]`` (``t_end dt mode method
-Ts dtype clip checkpoint remat_step forward_sensitivity_max``). Unknown keys and missing required
-keys raise ``ConfigError`` naming the key.
+Ts dtype clip checkpoint remat_step forward_sensitivity_max forward_sensitivity_width``).
+Unknown keys and missing required keys raise ``ConfigError`` naming the key.
 """
 
 from __future__ import annotations
@@ -51,7 +51,7 @@ DISTURBANCE_KINDS = ("paper", "constant", "step", "sines", "none")
 
 _SIM_KEYS = dict(t_end=10.0, dt=1e-3, mode="paper", method="dopri5", Ts=None, dtype="float64",
                  clip=100.0, checkpoint=False, remat_step=True,
-                 forward_sensitivity_max=4)  # fmt: skip
+                 forward_sensitivity_max=4, forward_sensitivity_width=128)  # fmt: skip
 _INITIAL_KEYS = dict(f=1.5, h=2.0, f_hat=0.0, h_hat=0.0, delta_hat=0.0, allow_outside_barrier=False)
 
 
@@ -181,6 +181,7 @@ def parse_config(raw: dict) -> Config:
             Ts=None if sim["Ts"] is None else float(sim["Ts"]), clip=float(sim["clip"]),
             checkpoint=sim["checkpoint"], remat_step=sim["remat_step"],
             forward_sensitivity_max=sim["forward_sensitivity_max"],
+            forward_sensitivity_width=sim["forward_sensitivity_width"],
         )  # fmt: skip
     except ValueError as err:
         raise ConfigError(str(err)) from None

@@ -15,6 +15,13 @@ program of the sensitivity pass is traced once, and read before it runs for whic
 each perturbed leaf reaches: an output that none reaches gets a zero tangent, so that the
 tangents are batched under ``vmap`` only where the values are (``_dependencies``).
 
+How many scalars are worth it depends on the batch: at batch 1 the loop's cost is its number of
+small loops and one more tangent costs little, at batch 64 each tangent costs about a forward
+pass. Beyond ``max_scalars`` the rule therefore also takes forward sensitivities while
+(scalars) x (batch) stays within ``width``, the batch being the product of the sizes of the
+``vmap``-s that the rule can see enclosing it (``_batch_size``), and the Jacobian within
+``max_entries`` numbers.
+
 The derivatives are those of the function itself in either case (tested against the reverse
 pass to roundoff); the cost moves from the backward pass to the forward one, and the memory of
 a gradient becomes the Jacobian of the outputs (outputs × perturbed scalars) instead of the
@@ -28,6 +35,7 @@ from collections.abc import Callable
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.custom_batching import custom_vmap
 from jax.custom_derivatives import SymbolicZero
 from jax.extend.core import jaxpr_as_fun
 from jax.interpreters import partial_eval as pe
@@ -43,6 +51,29 @@ def _inexact(x) -> bool:
 
 def _float0_zeros(x):
     return np.zeros(np.shape(x), jax.dtypes.float0)
+
+
+def _batch_size(leaves) -> int:
+    """The product of the sizes of the ``vmap``-s enclosing the rule that batch any of
+    ``leaves``, as far as the rule sees them: a ``custom_vmap`` identity applied to the leaves
+    records the axis size in its batching rule and applies itself again inside it for the
+    next enclosing ``vmap``. A ``vmap`` that batches a program already traced (a ``vmap`` of a
+    ``jit``-ed function that calls this one) reaches the rule only after it ran, so it counts
+    as 1 there."""
+    sizes = []
+
+    @custom_vmap
+    def probe(*xs):
+        return xs
+
+    @probe.def_vmap
+    def _rule(axis_size, in_batched, *xs):
+        sizes.append(int(axis_size))
+        probe(*xs)
+        return xs, tuple(in_batched)
+
+    probe(*(jax.lax.stop_gradient(x) for x in leaves))  # the values are not used
+    return int(np.prod(sizes))
 
 
 def _dependencies(jaxpr, n_leaves: int, n_live: int, n_floats: int) -> list[list[int]]:
@@ -73,14 +104,22 @@ def _apply(J, y, deps: list[int], bounds, t_parts):
     return jnp.tensordot(J, t, axes=1).astype(y.dtype)
 
 
-def forward_sensitive(fun: Callable, max_scalars: int, sensitivity_fun: Callable | None = None):
-    """``fun(*args)`` with the custom JVP of the module docstring.
+def forward_sensitive(fun: Callable, max_scalars: int, sensitivity_fun: Callable | None = None,
+                      *, width: int = 0, max_entries: int = 2**24,
+                      jvp_fun: Callable | None = None):  # fmt: skip
+    """``fun(*args)`` with the custom JVP of the module docstring: forward sensitivities when
+    the perturbed input scalars n satisfy n <= ``max_scalars``, or n x batch <= ``width`` with
+    a Jacobian of at most ``max_entries`` numbers (all batch members together), else the plain
+    JVP.
 
     ``sensitivity_fun`` (same signature and values as ``fun``) is what the forward sensitivities
-    differentiate (the closed loop passes a variant whose fusion barriers suit forward mode);
-    ``fun`` gives the primal value and the plain JVP beyond ``max_scalars``.
+    differentiate (the closed loop passes a variant whose fusion barriers suit forward mode),
+    ``jvp_fun`` what the plain JVP differentiates (default ``fun``, which gives the value):
+    the closed loop gives the value by a ``jit``-ed function, outside which the rule sees
+    the ``vmap``-s, and differentiates the function it compiles.
     """
     sens = fun if sensitivity_fun is None else sensitivity_fun
+    plain = fun if jvp_fun is None else jvp_fun
 
     @jax.custom_jvp
     def wrapped(*args):
@@ -92,10 +131,17 @@ def forward_sensitive(fun: Callable, max_scalars: int, sensitivity_fun: Callable
         live = [i for i, (p, t) in enumerate(zip(p_leaves, t_leaves, strict=True))
                 if not _is_zero(t) and _inexact(p)]  # fmt: skip
         n = sum(int(np.size(p_leaves[i])) for i in live)
-        if n == 0 or n > max_scalars:
+
+        def plain_jvp():
             dense = [(jnp.zeros_like(p) if _inexact(p) else _float0_zeros(p)) if _is_zero(t) else t
                      for p, t in zip(p_leaves, t_leaves, strict=True)]  # fmt: skip
-            return jax.jvp(fun, primals, tuple(jax.tree.unflatten(p_tree, dense)))
+            return jax.jvp(plain, primals, tuple(jax.tree.unflatten(p_tree, dense)))
+
+        batch = 1
+        if n > max_scalars and width > 0:
+            batch = _batch_size(p_leaves)
+        if n == 0 or (n > max_scalars and n * batch > width):
+            return plain_jvp()
         shapes = [np.shape(p_leaves[i]) for i in live]
         bounds = np.cumsum([0] + [int(np.prod(s)) for s in shapes])
         dtype = jnp.result_type(*(p_leaves[i] for i in live))
@@ -124,6 +170,8 @@ def forward_sensitive(fun: Callable, max_scalars: int, sensitivity_fun: Callable
 
         # Traced once: the program both gives the dependencies and is what runs.
         closed, shape = jax.make_jaxpr(columns, return_shape=True)(p_leaves, basis)
+        if n > max_scalars and n * batch * sum(y.size for y in shape[0]) > max_entries:
+            return plain_jvp()  # the Jacobian would outgrow the memory of the reverse pass
         flat = jaxpr_as_fun(closed)(*jax.tree.leaves((p_leaves, basis)))
         floats, jac, others = jax.tree.unflatten(jax.tree.structure(shape), flat)
         deps = _dependencies(closed.jaxpr, len(p_leaves), len(live), len(floats))

@@ -210,22 +210,22 @@ def test_vmap_equals_python_loop():
 
 
 def test_new_parameter_values_do_not_recompile():
-    from piezojax.closed_loop import _simulate
+    from piezojax.closed_loop import _run_compiled
 
     st = SimSettings(t_end=0.5)
     sc = Scenario.create(Squdel.create(), PaperDisturbance.create(1.0))
     simulate(LoopParams.create(parameter_set(1)), sc, st)
-    size = _simulate._cache_size()
+    size = _run_compiled._cache_size()
     outs = []
     for n, k1, G in ((1, 130.0, 2.0), (2, 90.0, 1.0), (3, 120.0, 0.5), (4, 60.0, 3.0)):
         p = LoopParams.create(parameter_set(n), controller=ControllerGains.create(k1=k1))
         s = Scenario.create(Squdel.create(kappa=0.1), PaperDisturbance.create(G), f0=1.6)
         outs.append(np.asarray(simulate(p, s, st)["f"]))
-    assert _simulate._cache_size() == size
+    assert _run_compiled._cache_size() == size
     assert np.abs(outs[0] - outs[1]).max() > 1e-3  # new values were used
     # a new static setting does compile (the counter works)
     simulate(LoopParams.create(parameter_set(1)), sc, st.replace(t_end=0.25))
-    assert _simulate._cache_size() == size + 1
+    assert _run_compiled._cache_size() == size + 1
 
 
 # --- 8. past the barrier: finite or reported, never silent NaN ---------------------------------

@@ -288,11 +288,12 @@ def test_boolean_settings_must_be_booleans(raw):
     raw["simulation"]["remat_step"] = 1
     refused(raw, "simulation.remat_step")
     raw["simulation"]["remat_step"] = False
-    for bad in (-1, 2.0, True):
-        raw["simulation"]["forward_sensitivity_max"] = bad
-        refused(raw, "simulation.forward_sensitivity_max")
-    raw["simulation"]["forward_sensitivity_max"] = 0
-    assert parse_config(raw).settings.forward_sensitivity_max == 0
+    for key in ("forward_sensitivity_max", "forward_sensitivity_width"):
+        for bad in (-1, 2.0, True):
+            raw["simulation"][key] = bad
+            refused(raw, f"simulation.{key}")
+        raw["simulation"][key] = 0
+        assert getattr(parse_config(raw).settings, key) == 0
     raw["initial"]["allow_outside_barrier"] = "yes"
     refused(raw, "initial.allow_outside_barrier")
 

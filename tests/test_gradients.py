@@ -42,6 +42,11 @@ def _ise(x, settings):
     return trajectory_metrics(traj, params.controller.l)["ise"]
 
 
+#: the settings of the reverse pass (without them a gradient w.r.t. these six scalars at batch 1
+#: takes forward sensitivities)
+REVERSE = dict(forward_sensitivity_max=0, forward_sensitivity_width=0)
+
+
 def test_grad_matches_central_differences_10s():
     st = SimSettings()  # the nominal 10 s, 1 ms, DOPRI5 paper loop
     x0 = jnp.asarray(X0)
@@ -67,12 +72,14 @@ def test_grad_matches_central_differences_10s():
 
 
 def test_checkpointed_and_plain_gradients_agree():
-    """The default (each step rematerialised), stored residuals (``remat_step=False``) and
-    checkpointed blocks (``checkpoint=True``) give one gradient."""
-    st = SimSettings(t_end=10.0)
+    """The reverse pass (each step rematerialised), stored residuals (``remat_step=False``),
+    checkpointed blocks (``checkpoint=True``) and the default (forward sensitivities for these
+    six scalars) give one gradient."""
+    st = SimSettings(t_end=10.0, **REVERSE)
     x0 = jnp.asarray(X0)
     default = jax.jit(jax.grad(lambda x: _ise(x, st)))(x0)
-    for kw in (dict(remat_step=False), dict(checkpoint=True)):
+    forward = dict(forward_sensitivity_max=4, forward_sensitivity_width=128)
+    for kw in (dict(remat_step=False), dict(checkpoint=True), forward):
         other = jax.jit(jax.grad(lambda x, kw=kw: _ise(x, st.replace(**kw))))(x0)
         # the same operations, recomputed in the backward pass: equal to roundoff (measured
         # ~1e-15 relative); 1e-10 allows XLA to fuse the recomputation differently
@@ -82,8 +89,9 @@ def test_checkpointed_and_plain_gradients_agree():
 def test_batched_and_second_order_derivatives():
     """``vmap`` of ``grad`` and of ``jacfwd`` equal a Python loop (through the batching rule of
     the stacked fusion barrier), and the Hessian through the rematerialised step equals the one
-    through stored residuals (an earlier batching rule of that barrier broke it)."""
-    st = SimSettings(t_end=0.2)
+    through stored residuals (an earlier batching rule of that barrier broke it); the reverse
+    pass's (``test_sensitivity`` checks the forward sensitivities')."""
+    st = SimSettings(t_end=0.2, **REVERSE)
     grad = jax.jit(jax.grad(lambda x: _ise(x, st)))
     for n in (1, 3):
         xs = jnp.asarray(X0) * jnp.linspace(0.98, 1.02, n)[:, None]
@@ -108,7 +116,7 @@ def test_remat_and_checkpoint_shrink_the_stored_residuals():
     """Measured at 2.5 s: about 292 numbers per step stored without ``remat_step``, 32 with it
     (the loop state, the hoisted signals, the loss's inputs), 4 with checkpointed blocks and
     signals evaluated in the step (``hoist=False``), which no longer grows with the state."""
-    st = SimSettings(t_end=2.5)
+    st = SimSettings(t_end=2.5, **REVERSE)
     stored = _residuals_per_step(st.replace(remat_step=False))
     remat = _residuals_per_step(st)
     blocks = _residuals_per_step(st.replace(checkpoint=True, hoist=False))

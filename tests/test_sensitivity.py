@@ -1,6 +1,7 @@
 """Forward sensitivities under reverse mode (``piezojax.sensitivity``, the default of
-``simulate`` for gradients w.r.t. at most ``SimSettings.forward_sensitivity_max`` scalars): the
-same derivatives as the reverse pass in every transformation, and the switch at the threshold."""
+``simulate`` for gradients w.r.t. at most ``SimSettings.forward_sensitivity_max`` scalars, or
+more while scalars x batch is at most ``forward_sensitivity_width``): the same derivatives as
+the reverse pass in every transformation, and the switch at the thresholds."""
 
 import dataclasses
 
@@ -35,12 +36,23 @@ def _toy(x, c, n):
     return dict(total=total, trace=trace, count=count, grid=grid)
 
 
-def _wrapped(max_scalars, seen):
+#: the settings of the reverse pass: no forward sensitivities at all
+REVERSE = dict(forward_sensitivity_max=0, forward_sensitivity_width=0)
+
+
+def _wrapped(max_scalars, seen, plain=None, **kw):
+    """``_toy`` with the custom JVP; ``seen`` records each trace of the forward sensitivities'
+    function, ``plain`` each trace of the plain JVP's."""
+
     def sens(*args):
-        seen.append(len(jax.tree.leaves(args)))  # traced once per use of the forward rule
+        seen.append(len(jax.tree.leaves(args)))
         return _toy(*args)
 
-    return forward_sensitive(_toy, max_scalars, sens)
+    def jvp_fun(*args):
+        (plain if plain is not None else []).append(len(jax.tree.leaves(args)))
+        return _toy(*args)
+
+    return forward_sensitive(_toy, max_scalars, sens, jvp_fun=jvp_fun, **kw)
 
 
 @pytest.mark.parametrize("n_x", [1, 3, 4])
@@ -64,6 +76,38 @@ def test_toy_gradients_equal_reverse_mode_at_the_threshold(n_x):
             np.testing.assert_allclose(g, w, rtol=1e-12, atol=0)
             assert np.all(np.asarray(w) != 0)
         assert bool(seen) == (count <= 4), (count, seen)
+
+
+def test_toy_width_counts_the_batch_the_rule_sees():
+    """With ``max_scalars`` 0 and ``width`` 6, x's 3 scalars take forward sensitivities
+    unbatched and in a vmap of 2 (in either order of vmap and grad), not in a vmap of 3 nor in
+    nested vmaps of 2 x 2, nor past ``max_entries``; the gradients equal the plain ones."""
+    c = jnp.asarray(1.3)
+    n = jnp.asarray(1, jnp.int32)
+
+    def loss(f, x):
+        out = f(x, c, n)
+        return out["total"] + jnp.sum(out["trace"] ** 2)
+
+    def check(run, x, forward, **kw):
+        plain = []
+        got = run(lambda x: loss(_wrapped(0, [], plain, width=6, **kw), x), x)
+        np.testing.assert_allclose(got, run(lambda x: loss(_toy, x), x), rtol=1e-12)
+        assert bool(plain) != forward, (x.shape, kw, plain)
+
+    x = jnp.asarray([0.4, 0.7, 0.2])
+
+    def grad(f, x):
+        return jax.grad(f)(x)
+
+    check(grad, x, True)
+    check(grad, x, False, max_entries=10)  # the trace's Jacobian alone is 5 x 3
+    for batch, forward in ((2, True), (3, False)):
+        xs = x * jnp.linspace(0.9, 1.1, batch)[:, None]
+        check(lambda f, xs: jax.grad(lambda xs: jnp.sum(jax.vmap(f)(xs)))(xs), xs, forward)
+        check(lambda f, xs: jax.vmap(jax.grad(f))(xs), xs, forward)
+    xss = x * jnp.linspace(0.9, 1.1, 4).reshape(2, 2, 1)
+    check(lambda f, xs: jax.vmap(jax.vmap(jax.grad(f)))(xs), xss, False)
 
 
 def test_toy_forward_mode_vmap_and_hessian():
@@ -136,10 +180,10 @@ def _ise(theta, settings, names=("k1", "k2")):
 
 def test_closed_loop_gradient_equals_the_reverse_pass():
     """grad of the ISE w.r.t. (k1, k2) over 1 s: forward sensitivities (the default) against
-    the reverse pass (``forward_sensitivity_max = 0``) and central differences; the same with
+    the reverse pass (``REVERSE``) and central differences; the same with
     every signal saved, under vmap, and the Hessian."""
     st = SimSettings(t_end=1.0)
-    rev = st.replace(forward_sensitivity_max=0)
+    rev = st.replace(**REVERSE)
     x0 = jnp.asarray([120.0, 100.0])
     grad_rev = jax.jit(jax.grad(lambda x: _ise(x, rev)))
     g_fwd = jax.jit(jax.grad(lambda x: _ise(x, st)))(x0)
@@ -157,9 +201,31 @@ def test_closed_loop_gradient_equals_the_reverse_pass():
     short = SimSettings(t_end=0.2)
     np.testing.assert_allclose(
         jax.jit(jax.hessian(lambda x: _ise(x, short)))(x0),
-        jax.jit(jax.hessian(lambda x: _ise(x, short.replace(forward_sensitivity_max=0))))(x0),
+        jax.jit(jax.hessian(lambda x: _ise(x, short.replace(**REVERSE))))(x0),
         rtol=1e-10,
     )
+
+
+def test_closed_loop_gradient_wrt_every_parameter():
+    """The gradient w.r.t. every parameter of the loop (33 scalars: forward sensitivities at
+    batch 1 by the width rule) equals the reverse pass's, leaf by leaf."""
+    sc = Scenario.create(Squdel.create(), PaperDisturbance.create(1.0))
+    st = SimSettings(t_end=0.2, save=("t", "e", "u"))
+
+    def loss(params, settings):
+        return trajectory_metrics(simulate(params, sc, settings, check=False), 0.6)["ise"]
+
+    params = LoopParams.create(parameter_set(1))
+    n = sum(np.size(x) for x in jax.tree.leaves(params) if jnp.issubdtype(x.dtype, jnp.inexact))
+    s = SimSettings()
+    assert s.forward_sensitivity_max < n <= s.forward_sensitivity_width
+    grad = jax.jit(jax.grad(loss), static_argnums=1)
+    got, want = grad(params, st), grad(params, st.replace(**REVERSE))
+    nonzero = 0
+    for g, w in zip(jax.tree.leaves(got), jax.tree.leaves(want), strict=True):
+        np.testing.assert_allclose(g, w, rtol=1e-10, atol=1e-14 * np.max(np.abs(w), initial=1))
+        nonzero += int(np.any(np.asarray(w) != 0))
+    assert nonzero >= 20
 
 
 def test_closed_loop_gradient_with_batched_gains():
@@ -179,7 +245,7 @@ def test_closed_loop_gradient_with_batched_gains():
         run = jax.vmap(jax.jit(traj, static_argnums=1), in_axes=(0, None))
         return jnp.sum(jax.vmap(lambda t: trajectory_metrics(t, 0.6)["ise"])(run(ks, settings)))
 
-    rev = st.replace(forward_sensitivity_max=0)
+    rev = st.replace(**REVERSE)
     out, dout = jax.jvp(lambda k: jax.vmap(traj, (0, None))(k, st), (ks,), (jnp.ones_like(ks),))
     for name in st.save:
         assert out.signals[name].shape == (2, st.n_steps + 1), name
@@ -205,15 +271,16 @@ def test_closed_loop_gradient_of_every_saved_signal_with_noise():
     noise = 1e-3 * jnp.cos(jnp.arange(st.n_steps + 1.0))
     k1 = jnp.asarray(120.0)
     grad = jax.jit(jax.grad(loss), static_argnums=2)
-    want = grad(k1, noise, st.replace(forward_sensitivity_max=0))
+    want = grad(k1, noise, st.replace(**REVERSE))
     assert want != 0
     np.testing.assert_allclose(grad(k1, noise, st), want, rtol=1e-10)
 
 
-def test_forward_sensitivity_max_must_be_a_count():
-    for bad in (-1, 1.5, True):
-        with pytest.raises(ValueError, match="forward_sensitivity_max"):
-            SimSettings(forward_sensitivity_max=bad)
+def test_forward_sensitivity_settings_must_be_counts():
+    for name in ("forward_sensitivity_max", "forward_sensitivity_width"):
+        for bad in (-1, 1.5, True):
+            with pytest.raises(ValueError, match=name):
+                SimSettings(**{name: bad})
 
 
 def test_online_metrics_gradient_equals_the_reverse_pass():
@@ -237,6 +304,6 @@ def test_online_metrics_gradient_equals_the_reverse_pass():
 
     x0 = jnp.asarray([120.0, 8.8])
     got = jax.jit(jax.grad(loss), static_argnums=1)(x0, st)
-    want = jax.jit(jax.grad(loss), static_argnums=1)(x0, st.replace(forward_sensitivity_max=0))
+    want = jax.jit(jax.grad(loss), static_argnums=1)(x0, st.replace(**REVERSE))
     assert np.all(np.asarray(want) != 0)
     np.testing.assert_allclose(got, want, rtol=1e-10)
