@@ -125,9 +125,9 @@ def online_metrics(
     ``soft_after`` [s] (to look past the initial transient). ``delay``: the sensor delay in
     sample periods (``closed_loop.step``; needs ``settings.max_delay`` >= it, clipped to it under
     tracing; ``None`` = 0). ``u_limit`` [V]: the voltage limit of ``voltage_excess`` (``None``:
-    no limit, 0). Differentiable (w.r.t. at most ``settings.forward_sensitivity_max`` scalars
-    by forward sensitivities, as ``simulate``; the Jacobian it keeps is metrics x scalars);
-    jit it with ``settings`` static."""
+    no limit, 0). Differentiable (by forward sensitivities for as few scalars as ``simulate``,
+    ``settings.forward_sensitivity_max`` and ``forward_sensitivity_width``; the Jacobian it
+    keeps is metrics x scalars); jit it with ``settings`` static."""
     s = settings.replace(save=_SAVE)
     N = s.n_steps
     B = block_length(N) if block is None else block
