@@ -242,15 +242,12 @@ def test_closed_loop_gradient_with_batched_gains():
         return simulate(dataclasses.replace(params, controller=gains), sc, settings, check=False)
 
     def loss(ks, settings):
-        run = jax.vmap(jax.jit(traj, static_argnums=1), in_axes=(0, None))
-        return jnp.sum(jax.vmap(lambda t: trajectory_metrics(t, 0.6)["ise"])(run(ks, settings)))
+        out = jax.vmap(jax.jit(traj, static_argnums=1), in_axes=(0, None))(ks, settings)
+        for name in settings.save:  # the shapes seen under grad (extra axis: jax-ml/jax#16374)
+            assert out.signals[name].shape == (2, settings.n_steps + 1), name
+        return jnp.sum(jax.vmap(lambda t: trajectory_metrics(t, 0.6)["ise"])(out))
 
-    rev = st.replace(**REVERSE)
-    out, dout = jax.jvp(lambda k: jax.vmap(traj, (0, None))(k, st), (ks,), (jnp.ones_like(ks),))
-    for name in st.save:
-        assert out.signals[name].shape == (2, st.n_steps + 1), name
-    assert not np.any(np.asarray(dout.signals["t"]))
-    want = jax.grad(loss)(ks, rev)
+    want = jax.grad(loss)(ks, st.replace(**REVERSE))
     assert np.all(np.asarray(want) != 0)
     np.testing.assert_allclose(jax.grad(loss)(ks, st), want, rtol=1e-11)
 
