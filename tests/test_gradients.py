@@ -86,6 +86,9 @@ def test_checkpointed_and_plain_gradients_agree():
         np.testing.assert_allclose(other, default, rtol=1e-10, atol=0, err_msg=str(kw))
 
 
+@pytest.mark.slow  # 66 s on 2 cores without AVX-512 (seven compiled reverse-mode programs); the
+# forward sensitivities' vmap and Hessian, and the barrier under every transformation, stay
+# in the default suite (test_sensitivity, test_stacked_fusion_barrier_...)
 def test_batched_and_second_order_derivatives():
     """``vmap`` of ``grad`` and of ``jacfwd`` equal a Python loop (through the batching rule of
     the stacked fusion barrier), and the Hessian through the rematerialised step equals the one
@@ -112,6 +115,7 @@ def _residuals_per_step(settings):
     return sum(leaf.size for leaf in jax.tree.leaves(vjp_fn)) / settings.n_steps
 
 
+@pytest.mark.slow  # 23 s: a memory claim, not a derivative
 def test_remat_and_checkpoint_shrink_the_stored_residuals():
     """Measured at 2.5 s: about 292 numbers per step stored without ``remat_step``, 32 with it
     (the loop state, the hoisted signals, the loss's inputs), 4 with checkpointed blocks and

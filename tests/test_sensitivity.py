@@ -180,8 +180,7 @@ def _ise(theta, settings, names=("k1", "k2")):
 
 def test_closed_loop_gradient_equals_the_reverse_pass():
     """grad of the ISE w.r.t. (k1, k2) over 1 s: forward sensitivities (the default) against
-    the reverse pass (``REVERSE``) and central differences; the same with
-    every signal saved, under vmap, and the Hessian."""
+    the reverse pass (``REVERSE``) and central differences, also under vmap."""
     st = SimSettings(t_end=1.0)
     rev = st.replace(**REVERSE)
     x0 = jnp.asarray([120.0, 100.0])
@@ -198,6 +197,13 @@ def test_closed_loop_gradient_equals_the_reverse_pass():
     batched = jax.jit(jax.vmap(jax.grad(lambda x: _ise(x, st))))(xs)
     loop = np.stack([grad_rev(x) for x in xs])
     np.testing.assert_allclose(batched, loop, rtol=1e-11)
+
+
+@pytest.mark.slow  # two compiled Hessians of the loop; the toy's Hessian is in the default suite
+def test_closed_loop_hessian_equals_the_reverse_pass():
+    """The Hessian of the ISE w.r.t. (k1, k2) over 0.2 s (forward mode over the forward
+    sensitivities) equals the reverse pass's."""
+    x0 = jnp.asarray([120.0, 100.0])
     short = SimSettings(t_end=0.2)
     np.testing.assert_allclose(
         jax.jit(jax.hessian(lambda x: _ise(x, short)))(x0),
