@@ -78,7 +78,8 @@ def test_checkpointed_and_plain_gradients_agree():
     st = SimSettings(t_end=10.0, **REVERSE)
     x0 = jnp.asarray(X0)
     default = jax.jit(jax.grad(lambda x: _ise(x, st)))(x0)
-    forward = dict(forward_sensitivity_max=4, forward_sensitivity_width=128)
+    d = SimSettings()  # the defaults, which take forward sensitivities for six scalars
+    forward = {k: getattr(d, k) for k in REVERSE}
     for kw in (dict(remat_step=False), dict(checkpoint=True), forward):
         other = jax.jit(jax.grad(lambda x, kw=kw: _ise(x, st.replace(**kw))))(x0)
         # the same operations, recomputed in the backward pass: equal to roundoff (measured
