@@ -651,19 +651,22 @@ def with_sensitivities(impl, settings: SimSettings, compiled=None, **kw):
     derivatives' tangents barred and has no use for the rematerialisation (the values are the
     same)."""
     run = functools.partial(compiled or impl, settings=settings, **kw)
-    plain = functools.partial(impl, settings=settings, **kw)
     forward = functools.partial(impl, settings=settings.replace(remat_step=False), **kw)
+
+    def plain(live):
+        return functools.partial(impl, settings=settings, live=live, **kw)
+
     off = settings.checkpoint
     return sensitivity.forward_sensitive(
         run, 0 if off else settings.forward_sensitivity_max, forward,
-        width=0 if off else settings.forward_sensitivity_width, jvp_fun=plain,
+        width=0 if off else settings.forward_sensitivity_width, jvp_for=plain,
     )  # fmt: skip
 
 
 def _run(params: LoopParams, scenario: Scenario, noise, delay,
-         settings: SimSettings) -> Trajectory:  # fmt: skip
+         settings: SimSettings, live=None) -> Trajectory:  # fmt: skip
     dtype = jnp.result_type(params.plant.p, scenario.f0)
-    model = prepare(params)
+    packed, unpack = pack_model(params, live)
     carry = init(params, scenario, settings)
     N = settings.n_steps
     steps = jnp.arange(N + 1, dtype=jnp.int32)
@@ -675,7 +678,7 @@ def _run(params: LoopParams, scenario: Scenario, noise, delay,
         inp = dict(inp, noise=nz)
         if settings.max_delay > 0:
             inp["delay"] = jnp.zeros((), jnp.int32) if delay is None else delay
-        return step(model, c, inp, settings)
+        return step(unpack(packed), c, inp, settings)
 
     if settings.hoist:
         grid = stage_inputs(scenario, steps, settings, dtype)
@@ -695,6 +698,52 @@ def _run(params: LoopParams, scenario: Scenario, noise, delay,
 
 
 _run_compiled = jax.jit(_run, static_argnames=("settings",))
+
+
+def pack_model(params: LoopParams, live=None):
+    """``prepare(params)`` as (packed, unpack): ``unpack(packed)`` is the ``LoopModel``, its
+    float leaves that the perturbed inputs ``live`` reach (one bool per leaf of the arguments
+    whose first is ``params``; ``None``: none) packed into one vector.
+
+    For the reverse pass (``with_sensitivities``): the loop's constants are its scan's, and
+    reverse mode accumulates the cotangent of each in the backward scan's carry, one loop per
+    leaf and step on XLA:CPU, plus a reduction over the batch per step for a constant shared
+    by a ``vmap``-ed batch. One vector of the perturbed ones is one accumulation, batched as a
+    whole where any of them is (its shared entries are summed once, after the loop).
+    Measured (the reverse pass of bench_simulate's ISE, 10 s, alternating runs):
+    value_and_grad w.r.t. every parameter 6.5-7.6 -> 5.0-6.2 forward passes at batch 1,
+    11-14 -> 7.8-9.0 at batch 64; w.r.t. (k1, k2) unchanged. The forward sensitivities do
+    not take it (every parameter packed: 4.4-4.6 against 3.6-3.8 at batch 1), nor does the
+    plain simulation (packed shared constants are batched: +15 % at batch 64)."""
+    model = prepare(params)
+    leaves, treedef = jax.tree.flatten(model)
+    if live is None:
+        return leaves, lambda ls: jax.tree.unflatten(treedef, ls)
+    n = len(jax.tree.leaves(params))
+    hit = sensitivity.reached(prepare, (params,), live[:n])
+    idx = [i for i, (x, h) in enumerate(zip(leaves, hit, strict=True))
+           if h and jnp.issubdtype(jnp.result_type(x), jnp.inexact)]  # fmt: skip
+    dtype = jnp.result_type(*(leaves[i] for i in idx)) if idx else None
+    idx = [i for i in idx if jnp.result_type(leaves[i]) == dtype]
+    if len(idx) < 2:
+        return leaves, lambda ls: jax.tree.unflatten(treedef, ls)
+    sizes = [int(np.size(leaves[i])) for i in idx]
+    offsets = np.cumsum([0] + sizes)
+    vector = jnp.concatenate([jnp.ravel(leaves[i]) for i in idx])
+    rest = [x for i, x in enumerate(leaves) if i not in idx]
+
+    def unpack(packed):
+        vector, rest = packed
+        out, others = [], iter(rest)
+        for i, x in enumerate(leaves):
+            if i in idx:
+                k = idx.index(i)
+                out.append(vector[offsets[k] : offsets[k + 1]].reshape(np.shape(x)))
+            else:
+                out.append(next(others))
+        return jax.tree.unflatten(treedef, out)
+
+    return (vector, rest), unpack
 
 
 def checkpoint_block(n_steps: int) -> int:

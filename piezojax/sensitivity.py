@@ -84,13 +84,26 @@ def _dependencies(jaxpr, n_leaves: int, n_live: int, n_floats: int) -> list[list
     from the primal function alone (jax-ml/jax#16374), so a tangent must be batched only where
     its primal is. An output that no batched parameter reaches (the time grid, a shared
     reference) must get an unbatched zero tangent, not J @ (batched tangents) with J = 0."""
-    n_out = len(jaxpr.outvars)
     deps = []
     for j in range(n_floats):
-        used = [o == n_floats + j for o in range(n_out)]  # outputs: floats, jac, others
-        _, used_in = pe.dce_jaxpr(jaxpr, used)
+        used_in = _inputs_read(jaxpr, n_floats + j)  # outputs: floats, jac, others
         deps.append([k for k in range(n_live) if used_in[n_leaves + k]])
     return deps
+
+
+def _inputs_read(jaxpr, out: int) -> list[bool]:
+    """For each input of ``jaxpr``, whether output ``out`` reads it."""
+    n_out = len(jaxpr.outvars)
+    return pe.dce_jaxpr(jaxpr, [o == out for o in range(n_out)])[1]
+
+
+def reached(fun: Callable, args: tuple, live) -> list[bool]:
+    """For each output leaf of ``fun(*args)``, whether it reads any input leaf that ``live``
+    (one bool per leaf of ``args``) marks: which outputs a perturbation of those reaches."""
+    closed = jax.make_jaxpr(fun)(*args)
+    live = list(live)
+    return [any(r and l for r, l in zip(_inputs_read(closed.jaxpr, j), live, strict=True))
+            for j in range(len(closed.jaxpr.outvars))]  # fmt: skip
 
 
 def _apply(J, y, deps: list[int], bounds, t_parts):
@@ -106,7 +119,7 @@ def _apply(J, y, deps: list[int], bounds, t_parts):
 
 def forward_sensitive(fun: Callable, max_scalars: int, sensitivity_fun: Callable | None = None,
                       *, width: int = 0, max_entries: int = 2**24,
-                      jvp_fun: Callable | None = None):  # fmt: skip
+                      jvp_for: Callable | None = None):  # fmt: skip
     """``fun(*args)`` with the custom JVP of the module docstring: forward sensitivities when
     the perturbed input scalars n satisfy n <= ``max_scalars``, or n x batch <= ``width`` with
     a Jacobian of at most ``max_entries`` numbers (all batch members together), else the plain
@@ -114,12 +127,14 @@ def forward_sensitive(fun: Callable, max_scalars: int, sensitivity_fun: Callable
 
     ``sensitivity_fun`` (same signature and values as ``fun``) is what the forward sensitivities
     differentiate (the closed loop passes a variant whose fusion barriers suit forward mode),
-    ``jvp_fun`` what the plain JVP differentiates (default ``fun``, which gives the value):
-    the closed loop gives the value by a ``jit``-ed function, outside which the rule sees
-    the ``vmap``-s, and differentiates the function it compiles.
+    ``jvp_for(live)`` what the plain JVP differentiates where the inputs that ``live`` marks
+    (one bool per leaf of the arguments) are perturbed (default ``fun``, which gives the
+    value): the closed loop gives the value by a ``jit``-ed function, outside which the rule
+    sees the ``vmap``-s, and differentiates the function it compiles, arranged for the
+    perturbed inputs (``closed_loop.pack_model``).
     """
     sens = fun if sensitivity_fun is None else sensitivity_fun
-    plain = fun if jvp_fun is None else jvp_fun
+    plain_for = (lambda live: fun) if jvp_for is None else jvp_for
 
     @jax.custom_jvp
     def wrapped(*args):
@@ -135,6 +150,7 @@ def forward_sensitive(fun: Callable, max_scalars: int, sensitivity_fun: Callable
         def plain_jvp():
             dense = [(jnp.zeros_like(p) if _inexact(p) else _float0_zeros(p)) if _is_zero(t) else t
                      for p, t in zip(p_leaves, t_leaves, strict=True)]  # fmt: skip
+            plain = plain_for(tuple(i in live for i in range(len(p_leaves))))
             return jax.jvp(plain, primals, tuple(jax.tree.unflatten(p_tree, dense)))
 
         batch = 1
@@ -189,4 +205,4 @@ def forward_sensitive(fun: Callable, max_scalars: int, sensitivity_fun: Callable
     return wrapped
 
 
-__all__ = ["forward_sensitive"]
+__all__ = ["forward_sensitive", "reached"]

@@ -51,7 +51,7 @@ from .closed_loop import (
     Scenario,
     SimSettings,
     init,
-    prepare,
+    pack_model,
     stage_inputs,
     step,
     with_sensitivities,
@@ -142,12 +142,13 @@ def online_metrics(
 
 
 def _online_metrics(params, scenario, noise_std, noise_key, delay, u_limit, *, settings, after,
-                    beta, block, checkpoint, cap, soft_after) -> dict[str, Array]:  # fmt: skip
+                    beta, block, checkpoint, cap, soft_after,
+                    live=None) -> dict[str, Array]:  # fmt: skip
     """``online_metrics`` with its arguments checked and ``block`` chosen."""
     dtype = jnp.result_type(params.plant.A, scenario.f0)
     s, B = settings, block
     N = s.n_steps
-    model = prepare(params)
+    packed, unpack = pack_model(params, live)
     l = params.controller.l
     T = jnp.asarray(s.period, dtype)
 
@@ -194,7 +195,7 @@ def _online_metrics(params, scenario, noise_std, noise_key, delay, u_limit, *, s
         inp = dict(w, noise=nz)
         if s.max_delay > 0:
             inp["delay"] = jnp.zeros((), jnp.int32) if delay is None else delay
-        carry, out = step(model, carry, inp, s)
+        carry, out = step(unpack(packed), carry, inp, s)
         return (carry, accumulate(acc, out, n)), None
 
     def one_block(state, b):

@@ -21,6 +21,8 @@ from piezojax import (
     simulate,
     trajectory_metrics,
 )
+from piezojax.closed_loop import pack_model, prepare
+from piezojax.params import PHYSICAL_NAMES
 from piezojax.sensitivity import forward_sensitive
 
 
@@ -48,11 +50,15 @@ def _wrapped(max_scalars, seen, plain=None, **kw):
         seen.append(len(jax.tree.leaves(args)))
         return _toy(*args)
 
-    def jvp_fun(*args):
-        (plain if plain is not None else []).append(len(jax.tree.leaves(args)))
-        return _toy(*args)
+    def jvp_for(live):
+        def jvp_fun(*args):
+            assert len(live) == len(jax.tree.leaves(args))
+            (plain if plain is not None else []).append(len(jax.tree.leaves(args)))
+            return _toy(*args)
 
-    return forward_sensitive(_toy, max_scalars, sens, jvp_fun=jvp_fun, **kw)
+        return jvp_fun
+
+    return forward_sensitive(_toy, max_scalars, sens, jvp_for=jvp_for, **kw)
 
 
 @pytest.mark.parametrize("n_x", [1, 3, 4])
@@ -256,6 +262,58 @@ def test_closed_loop_gradient_with_batched_gains():
     want = jax.grad(loss)(ks, st.replace(**REVERSE))
     assert np.all(np.asarray(want) != 0)
     np.testing.assert_allclose(jax.grad(loss)(ks, st), want, rtol=1e-11)
+
+
+def test_pack_model_packs_the_perturbed_constants():
+    """``pack_model`` (the reverse pass's scan constants): the LoopModel leaves that the
+    perturbed inputs reach go into one vector, the rest stay; unpacking gives ``prepare``'s
+    values exactly."""
+    params = LoopParams.create(parameter_set(1))
+    paths = [jax.tree_util.keystr(k) for k, _ in jax.tree.flatten_with_path(params)[0]]
+    want = jax.tree.leaves(prepare(params))
+
+    def live(*names):  # (group, field) pairs -> one bool per leaf of (params,)
+        return tuple(any(p == f".{g}.{f}" for g, f in names) for p in paths)
+
+    for names, size in [((), None), ((("controller", "k1"),), None),
+                        ((("controller", "k1"), ("controller", "k2")), 2),
+                        ((("observer", "theta"), ("plant", "A")), 4),  # K (3) and A
+                        (tuple(("plant", n) for n in PHYSICAL_NAMES), 8)]:  # fmt: skip
+        packed, unpack = pack_model(params, live(*names))
+        got = jax.tree.leaves(unpack(packed))
+        for g, w in zip(got, want, strict=True):
+            np.testing.assert_array_equal(g, w)
+        vector = packed[0] if isinstance(packed, tuple) else None
+        assert (None if vector is None else vector.size) == size, names
+    # every leaf: every float of the LoopModel in the vector
+    packed, _ = pack_model(params, (True,) * len(paths))
+    assert packed[0].size == sum(np.size(w) for w in want) and packed[1] == []
+
+
+def test_closed_loop_reverse_pass_with_batched_and_shared_parameters():
+    """Every parameter of the loop, the plants batched (two) and the rest shared, so that the
+    packed constants of the reverse pass mix batched and shared entries: its gradient equals
+    the forward sensitivities' (the default at this width), leaf by leaf."""
+    sc = Scenario.create(Squdel.create(), PaperDisturbance.create(1.0))
+    st = SimSettings(t_end=0.05, save=("t", "e", "u"))
+    base = LoopParams.create(parameter_set(1))
+    plants = jax.tree.map(lambda x: x * jnp.asarray([1.0, 1.1]), base.plant)
+
+    def loss(plants, rest, settings):
+        def one(plant):
+            params = dataclasses.replace(rest, plant=plant)
+            return trajectory_metrics(simulate(params, sc, settings, check=False), 0.6)["ise"]
+
+        return jnp.sum(jax.vmap(one)(plants))
+
+    grad = jax.jit(jax.grad(loss, argnums=(0, 1)), static_argnums=2)
+    want = grad(plants, base, st)
+    got = grad(plants, base, st.replace(**REVERSE))
+    nonzero = 0
+    for g, w in zip(jax.tree.leaves(got), jax.tree.leaves(want), strict=True):
+        np.testing.assert_allclose(g, w, rtol=1e-10, atol=1e-14 * np.max(np.abs(w), initial=1))
+        nonzero += int(np.any(np.asarray(w) != 0))
+    assert nonzero >= 20
 
 
 def test_closed_loop_gradient_of_every_saved_signal_with_noise():
