@@ -92,7 +92,7 @@ class SimSettings:
     (scalars) x (batch) is at most this width and their Jacobian at most 2^24 numbers, the
     batch being the product of the ``vmap`` sizes around ``simulate`` (a ``vmap`` of a
     ``jit``-ed function that calls ``simulate`` is not seen: it counts as 1). At batch 1 the
-    gradient w.r.t. every parameter (33 scalars) takes so 0.6-0.7 of the reverse pass's time.
+    gradient w.r.t. every parameter (33 scalars) takes so 0.66-0.81 of the reverse pass's time.
     ``checkpoint=True`` (which bounds the memory), or both at 0, use the reverse pass.
     """
 
