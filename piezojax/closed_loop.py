@@ -552,7 +552,16 @@ def _sampled_step(m: LoopModel, carry: LoopCarry, w: dict, noise, settings: SimS
         m.gains, m.model, e=e, f=fb, u=u, f_ref_rate=wk["f_ref_rate"], int_e=ie, **est
     )
 
+    # Each stage's state and derivative pass a barrier in the differentiated programs only
+    # (_materialize). Measured (2026-12-18, dopri5, value_and_grad of the ISE, 10 s, alternating
+    # runs): reverse pass w.r.t. four gains at batch 64 3.6-3.7 -> 2.0-2.1 forward passes, the
+    # plant's 9 parameters at batch 1 4.2-4.6 -> 3.7-4.0, the tuning step (rk4, online
+    # metrics, batch 8) 3.0 -> 2.7-2.9. In the plain simulation they made batch 1024 18 %
+    # faster but batch 1 1.5-3x slower, so it does not get them.
+    pred = carry.n >= 0
+
     def field(zs, wi):
+        zs = _materialize(pred, zs, primal="differentiated")
         f, h, u, fh, hh, dh, ie = (zs[i] for i in range(7))
         ys = _sense(f, held, noise)
         h_dot, x_dot = _plant_h_rate(m.plant, h, u, v, zs[7:] if n_x else None)
@@ -562,7 +571,8 @@ def _sampled_step(m: LoopModel, carry: LoopCarry, w: dict, noise, settings: SimS
         fh_dot = force_rate(m.model, fh, u, v, hh_dot, hh, dh) - K[0] * eps
         dz = jnp.stack([f_dot, h_dot, jnp.broadcast_to(v, f.shape), fh_dot, hh_dot,
                         -K[2] * eps, ys - wi["f_ref"]])  # fmt: skip
-        return (jnp.concatenate([dz, x_dot]) if n_x else dz), None
+        dz = jnp.concatenate([dz, x_dot]) if n_x else dz
+        return _materialize(pred, dz, primal="differentiated"), None
 
     tab = tableau(settings.method)
 
