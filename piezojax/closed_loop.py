@@ -80,20 +80,22 @@ class SimSettings:
     (SPEC §3), "voltage" from the voltage u as the equations say (the sampled mode always does).
     ``max_delay`` (integer >= 0) the longest sensor delay, in sample periods ``period``, that a
     step can be asked for (input ``"delay"``): the length of the carry's buffer of past measured
-    forces (0: no buffer, today's loop exactly). ``forward_sensitivity_max`` (integer >= 0,
-    default 4): a derivative of ``simulate`` with respect to at most this many input scalars
+    forces (0: no buffer, today's loop exactly). ``forward_sensitivity_max`` (integer >= 0;
+    ``None``, the default, is 4 in the paper mode and 0 in the sampled mode): a derivative of ``simulate`` with respect to at most this many input scalars
     (counted per simulation, inside ``vmap``) is computed by forward sensitivities, one forward
     pass that carries one tangent per scalar, and reverse mode transposes only the resulting
     Jacobian of the returned signals (``piezojax.sensitivity``; on XLA:CPU 1.4-1.6x cheaper
     than the reverse pass for one or two scalars, about even for four at batch 64, measured in
     ``experiments/bench_simulate.py``); a gradient then holds (saved signals) x (scalars)
     numbers per step instead of the reverse pass's ~32. ``forward_sensitivity_width`` (integer
-    >= 0, default 128): more scalars than that still take forward sensitivities while
+    >= 0; ``None``, the default, is 128 in the paper mode and 0 in the sampled mode): more scalars than that still take forward sensitivities while
     (scalars) x (batch) is at most this width and their Jacobian at most 2^24 numbers, the
     batch being the product of the ``vmap`` sizes around ``simulate`` (a ``vmap`` of a
     ``jit``-ed function that calls ``simulate`` is not seen: it counts as 1). At batch 1 the
     gradient w.r.t. every parameter (33 scalars) takes so 0.66-0.81 of the reverse pass's time.
-    ``checkpoint=True`` (which bounds the memory), or both at 0, use the reverse pass.
+    ``checkpoint=True`` (which bounds the memory), or both at 0, use the reverse pass. The
+    sampled mode's default is the reverse pass, which measured faster there
+    (``sensitivity_limits``).
     """
 
     t_end: float = 10.0
@@ -108,12 +110,14 @@ class SimSettings:
     save: tuple[str, ...] | None = None
     wiring: str = "published"
     max_delay: int = 0
-    forward_sensitivity_max: int = 4
-    forward_sensitivity_width: int = 128
+    forward_sensitivity_max: int | None = None
+    forward_sensitivity_width: int | None = None
 
     def __post_init__(self):
         for name in ("max_delay", "forward_sensitivity_max", "forward_sensitivity_width"):
             d = getattr(self, name)
+            if d is None and name != "max_delay":
+                continue
             if isinstance(d, bool) or not isinstance(d, (int, np.integer)) or d < 0:
                 raise ValueError(f"simulation.{name} must be an integer >= 0, got {d!r}")
             object.__setattr__(self, name, int(d))
@@ -143,6 +147,19 @@ class SimSettings:
             unknown = set(self.save) - set(SIGNAL_NAMES)
             if unknown:
                 raise ValueError(f"unknown signals to save {sorted(unknown)}; know {SIGNAL_NAMES}")
+
+    @property
+    def sensitivity_limits(self) -> tuple[int, int]:
+        """(``forward_sensitivity_max``, ``forward_sensitivity_width``) in effect: each as set,
+        or where ``None`` the mode's default, (4, 128) in the paper mode and (0, 0), the reverse
+        pass, in the sampled mode. Measured there (2026-12-18, alternating runs, gradient /
+        forward at 10 s): the plant's 9 parameters at batch 1 8.7 by forward sensitivities
+        against the reverse pass's 3.3, θ at batch 64 4.2 against 2.4, the tuning step (rk4,
+        online metrics, 9 gains, batch 8) 5.4 against 2.7-3.0. Read when the loop is
+        differentiated, so that ``replace(mode=...)`` gets the new mode's defaults."""
+        paper = self.mode == "paper"
+        m, w = self.forward_sensitivity_max, self.forward_sensitivity_width
+        return (4 if paper else 0) if m is None else m, (128 if paper else 0) if w is None else w
 
     @property
     def period(self) -> float:
@@ -667,9 +684,9 @@ def with_sensitivities(impl, settings: SimSettings, compiled=None, **kw):
         return functools.partial(impl, settings=settings, live=live, **kw)
 
     off = settings.checkpoint
+    n_max, width = settings.sensitivity_limits
     return sensitivity.forward_sensitive(
-        run, 0 if off else settings.forward_sensitivity_max, forward,
-        width=0 if off else settings.forward_sensitivity_width, jvp_for=plain,
+        run, 0 if off else n_max, forward, width=0 if off else width, jvp_for=plain,
     )  # fmt: skip
 
 

@@ -51,7 +51,7 @@ DISTURBANCE_KINDS = ("paper", "constant", "step", "sines", "none")
 
 _SIM_KEYS = dict(t_end=10.0, dt=1e-3, mode="paper", method="dopri5", Ts=None, dtype="float64",
                  clip=100.0, checkpoint=False, remat_step=True,
-                 forward_sensitivity_max=4, forward_sensitivity_width=128)  # fmt: skip
+                 forward_sensitivity_max=None, forward_sensitivity_width=None)  # fmt: skip
 _INITIAL_KEYS = dict(f=1.5, h=2.0, f_hat=0.0, h_hat=0.0, delta_hat=0.0, allow_outside_barrier=False)
 
 

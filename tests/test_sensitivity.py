@@ -229,8 +229,8 @@ def test_closed_loop_gradient_wrt_every_parameter():
 
     params = LoopParams.create(parameter_set(1))
     n = sum(np.size(x) for x in jax.tree.leaves(params) if jnp.issubdtype(x.dtype, jnp.inexact))
-    s = SimSettings()
-    assert s.forward_sensitivity_max < n <= s.forward_sensitivity_width
+    n_max, width = SimSettings().sensitivity_limits
+    assert n_max < n <= width
     grad = jax.jit(jax.grad(loss), static_argnums=1)
     got, want = grad(params, st), grad(params, st.replace(**REVERSE))
     nonzero = 0
@@ -342,6 +342,51 @@ def test_forward_sensitivity_settings_must_be_counts():
         for bad in (-1, 1.5, True):
             with pytest.raises(ValueError, match=name):
                 SimSettings(**{name: bad})
+
+
+def test_forward_sensitivity_defaults_follow_the_mode():
+    """Unset, the limits are the mode's: (4, 128) in the paper mode, the reverse pass in the
+    sampled mode, also after ``replace(mode=...)``; a value that is set is kept."""
+    assert SimSettings().sensitivity_limits == (4, 128)
+    assert SimSettings(mode="sampled").sensitivity_limits == (0, 0)
+    assert SimSettings().replace(mode="sampled").sensitivity_limits == (0, 0)
+    s = SimSettings(mode="sampled", forward_sensitivity_max=2)
+    assert s.sensitivity_limits == (2, 0)
+    assert s.replace(mode="paper").sensitivity_limits == (2, 128)
+
+
+def test_sampled_mode_gradient_takes_the_reverse_pass():
+    """The sampled mode's default gradient w.r.t. k1 is the reverse pass: the sensitivity
+    program (the forward-mode variant of the loop) is never traced, and the gradient equals
+    the one by forward sensitivities, asked for explicitly."""
+    from piezojax import closed_loop
+
+    st = SimSettings(t_end=0.05, mode="sampled", save=("t", "e", "u"))
+    params = LoopParams.create(parameter_set(1))
+    sc = Scenario.create(Squdel.create(), PaperDisturbance.create(1.0))
+    traced = []
+    run = closed_loop._run
+
+    def spy(*args, settings, **kw):
+        traced.append(settings.remat_step)  # the sensitivity program runs with remat_step off
+        return run(*args, settings=settings, **kw)
+
+    def loss(k1, settings):
+        p = dataclasses.replace(params, controller=dataclasses.replace(params.controller, k1=k1))
+        return trajectory_metrics(simulate(p, sc, settings, check=False), 0.6)["ise"]
+
+    k1 = jnp.asarray(120.0)
+    closed_loop._run = spy
+    try:
+        want = jax.grad(loss)(k1, st)
+        assert traced and all(traced)
+        traced.clear()
+        got = jax.grad(loss)(k1, st.replace(forward_sensitivity_max=4))
+        assert False in traced
+    finally:
+        closed_loop._run = run
+    assert want != 0
+    np.testing.assert_allclose(got, want, rtol=1e-10)
 
 
 def test_online_metrics_gradient_equals_the_reverse_pass():
