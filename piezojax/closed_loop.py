@@ -81,20 +81,21 @@ class SimSettings:
     ``max_delay`` (integer >= 0) the longest sensor delay, in sample periods ``period``, that a
     step can be asked for (input ``"delay"``): the length of the carry's buffer of past measured
     forces (0: no buffer, today's loop exactly). ``forward_sensitivity_max`` (integer >= 0;
-    ``None``, the default, is 4 in the paper mode and 0 in the sampled mode): a derivative of ``simulate`` with respect to at most this many input scalars
-    (counted per simulation, inside ``vmap``) is computed by forward sensitivities, one forward
-    pass that carries one tangent per scalar, and reverse mode transposes only the resulting
-    Jacobian of the returned signals (``piezojax.sensitivity``; on XLA:CPU 1.4-1.6x cheaper
-    than the reverse pass for one or two scalars, about even for four at batch 64, measured in
-    ``experiments/bench_simulate.py``); a gradient then holds (saved signals) x (scalars)
-    numbers per step instead of the reverse pass's ~32. ``forward_sensitivity_width`` (integer
-    >= 0; ``None``, the default, is 128 in the paper mode and 0 in the sampled mode): more scalars than that still take forward sensitivities while
-    (scalars) x (batch) is at most this width and their Jacobian at most 2^24 numbers, the
-    batch being the product of the ``vmap`` sizes around ``simulate`` (a ``vmap`` of a
-    ``jit``-ed function that calls ``simulate`` is not seen: it counts as 1). At batch 1 the
-    gradient w.r.t. every parameter (33 scalars) takes so 0.66-0.81 of the reverse pass's time.
-    ``checkpoint=True`` (which bounds the memory), or both at 0, use the reverse pass. The
-    sampled mode's default is the reverse pass, which measured faster there
+    ``None``, the default, is 4 in the paper mode and 0 in the sampled mode): a derivative of
+    ``simulate`` with respect to at most this many input scalars (counted per simulation, inside
+    ``vmap``) is computed by forward sensitivities, one forward pass that carries one tangent
+    per scalar, and reverse mode transposes only the resulting Jacobian of the returned signals
+    (``piezojax.sensitivity``; on XLA:CPU 1.4-1.6x cheaper than the reverse pass for one or two
+    scalars, about even for four at batch 64, measured in ``experiments/bench_simulate.py``); a
+    gradient then holds (saved signals) x (scalars) numbers per step instead of the reverse
+    pass's ~32. ``forward_sensitivity_width`` (integer >= 0; ``None``, the default, is 128 in
+    the paper mode and 0 in the sampled mode): more scalars than that still take forward
+    sensitivities while (scalars) x (batch) is at most this width and their Jacobian at most
+    2^24 numbers, the batch being the product of the ``vmap`` sizes around ``simulate`` (a
+    ``vmap`` of a ``jit``-ed function that calls ``simulate`` is not seen: it counts as 1). At
+    batch 1 the gradient w.r.t. every parameter (33 scalars) takes so 0.66-0.81 of the reverse
+    pass's time. ``checkpoint=True`` (which bounds the memory), or both at 0, use the reverse
+    pass. The sampled mode's default is the reverse pass, which measured faster there
     (``sensitivity_limits``).
     """
 
@@ -573,8 +574,8 @@ def _sampled_step(m: LoopModel, carry: LoopCarry, w: dict, noise, settings: SimS
     # (_materialize). Measured (2026-12-18, dopri5, value_and_grad of the ISE, 10 s, alternating
     # runs): reverse pass w.r.t. four gains at batch 64 3.6-3.7 -> 2.0-2.1 forward passes, the
     # plant's 9 parameters at batch 1 4.2-4.6 -> 3.7-4.0, the tuning step (rk4, online
-    # metrics, batch 8) 3.0 -> 2.7-2.9. In the plain simulation they made batch 1024 18 %
-    # faster but batch 1 1.5-3x slower, so it does not get them.
+    # metrics, batch 8) 3.0 -> 2.7-2.9. The derivatives' barrier in the plain simulation too
+    # made batch 1024 18 % faster but batch 1 1.5-3x slower, so it has none.
     pred = carry.n >= 0
 
     def field(zs, wi):

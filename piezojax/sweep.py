@@ -126,8 +126,8 @@ def online_metrics(
     sample periods (``closed_loop.step``; needs ``settings.max_delay`` >= it, clipped to it under
     tracing; ``None`` = 0). ``u_limit`` [V]: the voltage limit of ``voltage_excess`` (``None``:
     no limit, 0). Differentiable (by forward sensitivities for as few scalars as ``simulate``,
-    ``settings.sensitivity_limits``, the reverse pass by default in the sampled mode; the Jacobian it
-    keeps is metrics x scalars); jit it with ``settings`` static."""
+    ``settings.sensitivity_limits``, the reverse pass by default in the sampled mode; the
+    Jacobian it keeps is metrics x scalars); jit it with ``settings`` static."""
     s = settings.replace(save=_SAVE)
     N = s.n_steps
     B = block_length(N) if block is None else block
