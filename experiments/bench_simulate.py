@@ -24,7 +24,9 @@ grid are hoisted once. Measured in one run on this machine:
   ``forward_sensitivity_width``), the reverse pass (each step rematerialised), stored
   residuals (``remat_step=False``) and checkpointed blocks (``checkpoint=True``), and of the
   default and the reverse pass with respect to every parameter of the loop (batch 1 and 64)
-  and to a few sets of parameters (batch 1).
+  and to a few sets of parameters (batch 1); in the sampled mode (Dormand-Prince, Ts = dt),
+  its default (the reverse pass) against forward sensitivities asked for
+  (``SAMPLED_CASES``: the plant's 9 parameters at batch 1, θ and four gains at batch 64).
 
 Scenario-steps per second = batch × steps / wall time (best of ``--repeats``); it does not depend
 on the horizon, so the slow baselines run shorter horizons (stated in the table).
@@ -261,6 +263,42 @@ GRAD_SUBSETS = {  # label: the parameters of a batch-1 gradient, (group, field) 
 }  # fmt: skip
 
 
+SAMPLED_CASES = [  # label, (group, field) pairs, batch: the sampled mode's gradients
+    ("the true plant's 9 physical parameters", GRAD_SUBSETS["the true plant's 9 physical parameters"], 1),
+    ("theta", GRAD_SUBSETS["theta"], 64),
+    ("k1 k2 L1 M1", [("controller", n) for n in ("k1", "k2", "L1", "M1")], 64),
+]  # fmt: skip
+SAMPLED_VARIANTS = {  # label: SimSettings keywords on top of mode = "sampled"
+    "default (the sampled mode's: reverse pass)": {},
+    "forward sensitivities": dict(forward_sensitivity_max=64),
+}
+
+
+def bench_grad_sampled(t_end, repeats, log, cases=SAMPLED_CASES):
+    """value_and_grad of the summed ISE in the sampled mode (Dormand-Prince, Ts = dt) against
+    its forward pass, by the mode's default (the reverse pass) and by forward sensitivities
+    asked for, for each of ``cases`` (the parameters shared by the batch)."""
+    out = []
+    for (label, names, B), variant in [(c, v) for c in cases for v in SAMPLED_VARIANTS]:
+        kw = dict(mode="sampled", **SAMPLED_VARIANTS[variant])
+        bench = JaxBench(t_end, jnp.float64, **kw)
+        plant = bench.plant(perturbed_plants(B), device=jax.devices()[0])
+        groups = dict(plant=jax.tree.map(lambda a: a[0], plant), model=bench.model,
+                      observer=bench.observer, controller=bench.gains)  # fmt: skip
+        theta = jnp.array([getattr(groups[g], f) for g, f in names])
+        loss = functools.partial(bench.ise_of, names=tuple(names))
+        f, vg = jax.jit(loss), jax.jit(jax.value_and_grad(loss, 1))
+        jax.block_until_ready((f(plant, theta), vg(plant, theta)))
+        t_f, t_g = best_times([lambda p=plant, th=theta, f=f: f(p, th),
+                               lambda p=plant, th=theta, g=vg: g(p, th)], repeats)  # fmt: skip
+        out.append(dict(batch=B, variant=f"sampled mode, {variant}, {label}", settings=kw,
+                        t_end=t_end, forward_s=t_f, value_and_grad_s=t_g, ratio=t_g / t_f,
+                        n_gradient_entries=len(names)))  # fmt: skip
+        log(f"  grad B={B} sampled mode, {variant}, {label} ({len(names)} numbers): forward "
+            f"{t_f * 1e3:.1f} ms, value_and_grad {t_g * 1e3:.1f} ms, ratio {t_g / t_f:.2f}")  # fmt: skip
+    return out
+
+
 def bench_grad(t_end, batches, repeats, log):
     """Cost of value_and_grad of the (summed) ISE w.r.t. (k1, k2) relative to the forward ISE,
     for each variant of ``GRAD_VARIANTS`` (the forward is the same plain simulation), and of the
@@ -420,6 +458,8 @@ def main(argv=None):
     compile_info = bench_jax(t_jax, batches, reps, rows, log)
     first = bench_first_call(t_jax, log)
     grads = bench_grad(t_jax, grad_b, reps, log)
+    grads += bench_grad_sampled(t_jax, max(reps, 5), log,
+                                [(lab, names, min(B, max(grad_b))) for lab, names, B in SAMPLED_CASES])  # fmt: skip
     log("NumPy ...")
     bench_numpy(t_np, batches, max(1, reps - 1), rows, log)
     log("solve_ivp ...")
