@@ -263,6 +263,17 @@ GRAD_SUBSETS = {  # label: the parameters of a batch-1 gradient, (group, field) 
 }  # fmt: skip
 
 
+def time_subset(bench, plant, groups, names, repeats) -> tuple[float, float]:
+    """Best wall times of the summed ISE and of its value_and_grad w.r.t. the parameters
+    ``names`` ((group, field) pairs, at their values in ``groups``), interleaved."""
+    theta = jnp.array([getattr(groups[g], f) for g, f in names])
+    loss = functools.partial(bench.ise_of, names=tuple(names))
+    f, vg = jax.jit(loss), jax.jit(jax.value_and_grad(loss, 1))
+    jax.block_until_ready((f(plant, theta), vg(plant, theta)))
+    t_f, t_g = best_times([lambda: f(plant, theta), lambda: vg(plant, theta)], repeats)
+    return t_f, t_g
+
+
 SAMPLED_CASES = [  # label, (group, field) pairs, batch: the sampled mode's gradients
     ("the true plant's 9 physical parameters", GRAD_SUBSETS["the true plant's 9 physical parameters"], 1),
     ("theta", GRAD_SUBSETS["theta"], 64),
@@ -285,12 +296,7 @@ def bench_grad_sampled(t_end, repeats, log, cases=SAMPLED_CASES):
         plant = bench.plant(perturbed_plants(B), device=jax.devices()[0])
         groups = dict(plant=jax.tree.map(lambda a: a[0], plant), model=bench.model,
                       observer=bench.observer, controller=bench.gains)  # fmt: skip
-        theta = jnp.array([getattr(groups[g], f) for g, f in names])
-        loss = functools.partial(bench.ise_of, names=tuple(names))
-        f, vg = jax.jit(loss), jax.jit(jax.value_and_grad(loss, 1))
-        jax.block_until_ready((f(plant, theta), vg(plant, theta)))
-        t_f, t_g = best_times([lambda p=plant, th=theta, f=f: f(p, th),
-                               lambda p=plant, th=theta, g=vg: g(p, th)], repeats)  # fmt: skip
+        t_f, t_g = time_subset(bench, plant, groups, names, repeats)
         out.append(dict(batch=B, variant=f"sampled mode, {variant}, {label}", settings=kw,
                         t_end=t_end, forward_s=t_f, value_and_grad_s=t_g, ratio=t_g / t_f,
                         n_gradient_entries=len(names)))  # fmt: skip
@@ -357,12 +363,7 @@ def bench_grad(t_end, batches, repeats, log):
     ]
     for label, names, variant in subsets:
         bench = JaxBench(t_end, jnp.float64, **GRAD_VARIANTS[variant])
-        theta = jnp.array([getattr(groups[g], f) for g, f in names])
-        loss = functools.partial(bench.ise_of, names=tuple(names))
-        f, vg = jax.jit(loss), jax.jit(jax.value_and_grad(loss, 1))
-        jax.block_until_ready((f(plant, theta), vg(plant, theta)))
-        t_f, t_g = best_times([lambda p=plant, th=theta, f=f: f(p, th),
-                               lambda p=plant, th=theta, g=vg: g(p, th)], grad_repeats)  # fmt: skip
+        t_f, t_g = time_subset(bench, plant, groups, names, grad_repeats)
         out.append(dict(batch=1, variant=f"{variant}, {label}", settings=GRAD_VARIANTS[variant],
                         t_end=t_end, forward_s=t_f, value_and_grad_s=t_g, ratio=t_g / t_f,
                         n_gradient_entries=len(names)))  # fmt: skip
