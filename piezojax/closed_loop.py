@@ -743,32 +743,27 @@ def pack_model(params: LoopParams, live=None):
     11-14 -> 7.8-9.0 at batch 64; w.r.t. (k1, k2) unchanged. The forward sensitivities do
     not take it (every parameter packed: 4.4-4.6 against 3.6-3.8 at batch 1), nor does the
     plain simulation (packed shared constants are batched: +15 % at batch 64)."""
-    model = prepare(params)
-    leaves, treedef = jax.tree.flatten(model)
-    if live is None:
-        return leaves, lambda ls: jax.tree.unflatten(treedef, ls)
-    n = len(jax.tree.leaves(params))
-    hit = sensitivity.reached(prepare, (params,), live[:n])
-    idx = [i for i, (x, h) in enumerate(zip(leaves, hit, strict=True))
-           if h and jnp.issubdtype(jnp.result_type(x), jnp.inexact)]  # fmt: skip
-    dtype = jnp.result_type(*(leaves[i] for i in idx)) if idx else None
-    idx = [i for i in idx if jnp.result_type(leaves[i]) == dtype]
+    leaves, treedef = jax.tree.flatten(prepare(params))
+    idx = []
+    if live is not None:
+        hit = sensitivity.reached(prepare, (params,), live[: len(jax.tree.leaves(params))])
+        idx = [i for i, (x, h) in enumerate(zip(leaves, hit, strict=True))
+               if h and jnp.issubdtype(jnp.result_type(x), jnp.inexact)]  # fmt: skip
+        if idx:  # one dtype per vector: the widest, the others stay apart
+            dtype = jnp.result_type(*(leaves[i] for i in idx))
+            idx = [i for i in idx if jnp.result_type(leaves[i]) == dtype]
     if len(idx) < 2:
         return leaves, lambda ls: jax.tree.unflatten(treedef, ls)
-    sizes = [int(np.size(leaves[i])) for i in idx]
-    offsets = np.cumsum([0] + sizes)
+    offsets = np.cumsum([0] + [int(np.size(leaves[i])) for i in idx])
+    slot = {i: k for k, i in enumerate(idx)}  # leaf index -> its block of the vector
     vector = jnp.concatenate([jnp.ravel(leaves[i]) for i in idx])
-    rest = [x for i, x in enumerate(leaves) if i not in idx]
+    rest = [x for i, x in enumerate(leaves) if i not in slot]
 
     def unpack(packed):
         vector, rest = packed
-        out, others = [], iter(rest)
-        for i, x in enumerate(leaves):
-            if i in idx:
-                k = idx.index(i)
-                out.append(vector[offsets[k] : offsets[k + 1]].reshape(np.shape(x)))
-            else:
-                out.append(next(others))
+        others = iter(rest)
+        out = [vector[offsets[slot[i]] : offsets[slot[i] + 1]].reshape(np.shape(x))
+               if i in slot else next(others) for i, x in enumerate(leaves)]  # fmt: skip
         return jax.tree.unflatten(treedef, out)
 
     return (vector, rest), unpack

@@ -355,7 +355,7 @@ def test_forward_sensitivity_defaults_follow_the_mode():
     assert s.replace(mode="paper").sensitivity_limits == (2, 128)
 
 
-def test_sampled_mode_gradient_takes_the_reverse_pass():
+def test_sampled_mode_gradient_takes_the_reverse_pass(monkeypatch):
     """The sampled mode's default gradient w.r.t. k1 is the reverse pass: the sensitivity
     program (the forward-mode variant of the loop) is never traced, and the gradient equals
     the one by forward sensitivities, asked for explicitly."""
@@ -376,15 +376,12 @@ def test_sampled_mode_gradient_takes_the_reverse_pass():
         return trajectory_metrics(simulate(p, sc, settings, check=False), 0.6)["ise"]
 
     k1 = jnp.asarray(120.0)
-    closed_loop._run = spy
-    try:
-        want = jax.grad(loss)(k1, st)
-        assert traced and all(traced)
-        traced.clear()
-        got = jax.grad(loss)(k1, st.replace(forward_sensitivity_max=4))
-        assert False in traced
-    finally:
-        closed_loop._run = run
+    monkeypatch.setattr(closed_loop, "_run", spy)
+    want = jax.grad(loss)(k1, st)
+    assert traced and all(traced)
+    traced.clear()
+    got = jax.grad(loss)(k1, st.replace(forward_sensitivity_max=4))
+    assert False in traced
     assert want != 0
     np.testing.assert_allclose(got, want, rtol=1e-10)
 
