@@ -3,6 +3,9 @@ PYTHON ?= python3
 VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
+# pytest-xdist workers: most of a test's time is one thread running small XLA loops, so two
+# processes on two cores take about 0.6 of the serial time (8.2 against 13.3 min, 2026-12-18)
+TEST_WORKERS ?= auto
 
 .PHONY: demo test test-slow lint bench clean
 
@@ -16,10 +19,10 @@ demo: $(STAMP)
 	$(PY) experiments/reproduce_paper.py --out results/paper --force
 
 test: $(STAMP) lint
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -n $(TEST_WORKERS)
 
 test-slow: $(STAMP)
-	$(PY) -m pytest -q -m slow
+	$(PY) -m pytest -q -n $(TEST_WORKERS) -m slow
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check piezojax tests experiments
