@@ -106,6 +106,49 @@ def reached(fun: Callable, args: tuple, live) -> list[bool]:
             for j in range(len(closed.jaxpr.outvars))]  # fmt: skip
 
 
+#: forward sensitivities for a batch of more members than this run in chunks of it (``_in_chunks``)
+CHUNK = 256
+
+
+def _in_chunks(closed, args, chunk: int) -> list:
+    """``jaxpr_as_fun(closed)(*args)``, where under a ``vmap`` of more than ``chunk`` members
+    the members run as a ``lax.map`` over chunks of at most ``chunk`` (each a ``vmap``).
+
+    The forward sensitivities' per-step working set is (values) x (batch); at batch 1024 it
+    outgrows the cache and the pass costs twice what four chunks of 256 do (the gradient of
+    bench_simulate's ISE w.r.t. (k1, k2), 10 s, 2026-12-18: 6.7 forward passes unchunked,
+    3.1-3.4 in chunks of 128-512). A ``custom_vmap`` gets to split the batch because the rule
+    runs inside the enclosing ``vmap``; only the innermost is chunked. An output that no batched
+    input reaches is returned unbatched."""
+    fun = jaxpr_as_fun(closed)
+
+    @custom_vmap
+    def call(*xs):
+        return fun(*xs)
+
+    @call.def_vmap
+    def _rule(axis_size, in_batched, *xs):
+        in_batched = list(in_batched)
+        out_batched = [any(r and b for r, b in zip(_inputs_read(closed.jaxpr, j), in_batched,
+                                                       strict=True))
+                       for j in range(len(closed.jaxpr.outvars))]  # fmt: skip
+
+        def member(batched):
+            vals = iter(batched)
+            return fun(*(next(vals) if b else x for x, b in zip(xs, in_batched, strict=True)))
+
+        batched = tuple(x for x, b in zip(xs, in_batched, strict=True) if b)
+        if not batched:  # a vmap that batches none of the arguments (jacfwd's, say)
+            return fun(*xs), out_batched
+        if axis_size > chunk:
+            out = jax.lax.map(member, batched, batch_size=chunk)
+        else:
+            out = jax.vmap(member)(batched)
+        return [o if b else o[0] for o, b in zip(out, out_batched, strict=True)], out_batched
+
+    return call(*args)
+
+
 def _apply(J, y, deps: list[int], bounds, t_parts):
     """J @ θ̇ over the blocks ``deps`` only; an unbatched zero where there are none."""
     if not deps:
@@ -118,12 +161,13 @@ def _apply(J, y, deps: list[int], bounds, t_parts):
 
 
 def forward_sensitive(fun: Callable, max_scalars: int, sensitivity_fun: Callable | None = None,
-                      *, width: int = 0, max_entries: int = 2**24,
+                      *, width: int = 0, max_entries: int = 2**24, chunk: int | None = None,
                       jvp_for: Callable | None = None):  # fmt: skip
     """``fun(*args)`` with the custom JVP of the module docstring: forward sensitivities when
     the perturbed input scalars n satisfy n <= ``max_scalars``, or n x batch <= ``width`` with
     a Jacobian of at most ``max_entries`` numbers (all batch members together), else the plain
-    JVP.
+    JVP. Forward sensitivities for a batch of more than ``chunk`` members (default ``CHUNK``, read
+    when the rule runs) run in chunks of ``chunk`` (``_in_chunks``; 0: never).
 
     ``sensitivity_fun`` (same signature and values as ``fun``) is what the forward sensitivities
     differentiate (the closed loop passes a variant whose fusion barriers suit forward mode),
@@ -153,8 +197,9 @@ def forward_sensitive(fun: Callable, max_scalars: int, sensitivity_fun: Callable
             plain = plain_for(tuple(i in live for i in range(len(p_leaves))))
             return jax.jvp(plain, primals, tuple(jax.tree.unflatten(p_tree, dense)))
 
+        chunk_ = CHUNK if chunk is None else chunk
         batch = 1
-        if n > max_scalars and width > 0:
+        if (n > max_scalars and width > 0) or (0 < n <= max_scalars and chunk_ > 0):
             batch = _batch_size(p_leaves)
         if n == 0 or (n > max_scalars and n * batch > width):
             return plain_jvp()
@@ -188,7 +233,11 @@ def forward_sensitive(fun: Callable, max_scalars: int, sensitivity_fun: Callable
         closed, shape = jax.make_jaxpr(columns, return_shape=True)(p_leaves, basis)
         if n > max_scalars and n * batch * sum(y.size for y in shape[0]) > max_entries:
             return plain_jvp()  # the Jacobian would outgrow the memory of the reverse pass
-        flat = jaxpr_as_fun(closed)(*jax.tree.leaves((p_leaves, basis)))
+        args = jax.tree.leaves((p_leaves, basis))
+        if 0 < chunk_ < batch:
+            flat = _in_chunks(closed, args, chunk_)
+        else:
+            flat = jaxpr_as_fun(closed)(*args)
         floats, jac, others = jax.tree.unflatten(jax.tree.structure(shape), flat)
         deps = _dependencies(closed.jaxpr, len(p_leaves), len(live), len(floats))
         o_tree, is_float = structure

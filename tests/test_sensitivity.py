@@ -23,6 +23,7 @@ from piezojax import (
 )
 from piezojax.closed_loop import pack_model, prepare
 from piezojax.params import PHYSICAL_NAMES
+from piezojax import sensitivity
 from piezojax.sensitivity import forward_sensitive
 
 
@@ -146,6 +147,51 @@ def test_toy_forward_mode_vmap_and_hessian():
     np.testing.assert_allclose(batched, loop, rtol=1e-12)
 
 
+def _spy_chunks(monkeypatch, chunk):
+    """Set ``sensitivity.CHUNK``; the returned list records each call of ``_in_chunks``."""
+    monkeypatch.setattr(sensitivity, "CHUNK", chunk)
+    calls, real = [], sensitivity._in_chunks
+    monkeypatch.setattr(sensitivity, "_in_chunks", lambda *a: calls.append(a[2]) or real(*a))
+    return calls
+
+
+def test_toy_forward_sensitivities_of_a_large_batch_run_in_chunks(monkeypatch):
+    """Past ``sensitivity.CHUNK`` members (here 2) the forward sensitivities run as a
+    ``lax.map`` over chunks (5 members: two chunks and a remainder of one): grad of the batch,
+    vmap of grad and the Hessian equal the plain function's, with per-member and shared c, and
+    the grid (which no parameter reaches) through it too."""
+    calls = _spy_chunks(monkeypatch, 2)
+    xs = jnp.linspace(0.2, 0.9, 10).reshape(5, 2)
+    cs = jnp.linspace(0.8, 1.4, 5)
+    n = jnp.asarray(1, jnp.int32)
+    f = _wrapped(4, [])
+
+    def loss(g, xs, c, c_axis):
+        o = jax.vmap(g, in_axes=(0, c_axis, None))(xs, c, n)
+        return jnp.sum(o["total"]) + jnp.sum(o["grid"] * o["trace"] ** 2)
+
+    for c, c_axis in ((cs, 0), (cs[0], None)):
+        got = jax.grad(loss, (1, 2))(f, xs, c, c_axis)
+        want = jax.grad(loss, (1, 2))(_toy, xs, c, c_axis)
+        for g, w in zip(got, want, strict=True):
+            np.testing.assert_allclose(g, w, rtol=1e-12)
+    assert calls == [2, 2], calls
+
+    def total(g):
+        return lambda x, c: g(x, c, n)["total"]
+
+    got = jax.vmap(jax.grad(total(f), (0, 1)))(xs, cs)
+    want = jax.vmap(jax.grad(total(_toy), (0, 1)))(xs, cs)
+    for g, w in zip(got, want, strict=True):
+        np.testing.assert_allclose(g, w, rtol=1e-12)
+    np.testing.assert_allclose(jax.vmap(jax.hessian(total(f)))(xs, cs),
+                               jax.vmap(jax.hessian(total(_toy)))(xs, cs), rtol=1e-12)  # fmt: skip
+    assert len(calls) == 4, calls
+    calls.clear()
+    jax.grad(loss, 1)(f, xs[:2], cs[:2], 0)  # within the chunk: the plain path
+    assert calls == []
+
+
 def test_toy_batched_parameters_under_jit_and_vmap():
     """Per-example parameters under vmap of a jitted function (vmap then batches the program,
     custom_jvp inferring which outputs are batched from the primal alone): the grid, which no
@@ -203,6 +249,19 @@ def test_closed_loop_gradient_equals_the_reverse_pass():
     batched = jax.jit(jax.vmap(jax.grad(lambda x: _ise(x, st))))(xs)
     loop = np.stack([grad_rev(x) for x in xs])
     np.testing.assert_allclose(batched, loop, rtol=1e-11)
+
+
+def test_closed_loop_forward_sensitivities_in_chunks(monkeypatch):
+    """With ``sensitivity.CHUNK`` = 2, the gradient of the summed ISE over a vmap of 4 gain
+    pairs takes the forward sensitivities in two chunks and equals the reverse pass (the toy
+    test covers a remainder)."""
+    calls = _spy_chunks(monkeypatch, 2)
+    st = SimSettings(t_end=0.2, save=("t", "e", "u"))
+    xs = jnp.asarray([120.0, 100.0]) * jnp.linspace(0.9, 1.1, 4)[:, None]
+    got = jax.jit(jax.grad(lambda xs: jnp.sum(jax.vmap(lambda x: _ise(x, st))(xs))))(xs)
+    assert calls == [2]
+    want = jax.jit(jax.vmap(jax.grad(lambda x: _ise(x, st.replace(**REVERSE)))))(xs)
+    np.testing.assert_allclose(got, want, rtol=1e-11)
 
 
 @pytest.mark.slow  # two compiled Hessians of the loop; the toy's Hessian is in the default suite
