@@ -19,7 +19,7 @@ grid are hoisted once. Measured in one run on this machine:
   by step (one solve per 1 ms step with the memories held);
 - piezojax's first-call compile time and the cost of ``jax.grad`` of the ISE with respect to the
   controller gains (k1, k2) relative to one forward simulation (batch 1, and batch 64 with a
-  summed loss), for the default (forward sensitivities, as for any gradient w.r.t. at most
+  summed loss; and batch 1024 for the default and the reverse pass), for the default (forward sensitivities, as for any gradient w.r.t. at most
   ``SimSettings.forward_sensitivity_max`` scalars or scalars x batch at most
   ``forward_sensitivity_width``), the reverse pass (each step rematerialised), stored
   residuals (``remat_step=False``) and checkpointed blocks (``checkpoint=True``), and of the
@@ -305,6 +305,34 @@ def bench_grad_sampled(t_end, repeats, log, cases=SAMPLED_CASES):
     return out
 
 
+def grad_k12(t_end, B, variant, fwd, repeats, log) -> dict:
+    """The row of value_and_grad of the summed ISE w.r.t. (k1, k2) at batch B for the settings
+    ``GRAD_VARIANTS[variant]``, against the forward ``fwd`` and central differences."""
+    bench = JaxBench(t_end, jnp.float64, **GRAD_VARIANTS[variant])
+    k12 = jnp.array([120.0, 100.0])
+    vg = jax.jit(jax.value_and_grad(bench.ise_loss, argnums=1))
+    plant = bench.plant(perturbed_plants(B), device=jax.devices()[0])
+    jax.block_until_ready(fwd(plant, k12))
+    value, grad = jax.block_until_ready(vg(plant, k12))
+    t_f, t_g = best_times([lambda p=plant, k=k12: fwd(p, k),
+                           lambda p=plant, k=k12, g=vg: g(p, k)], repeats)  # fmt: skip
+    eps = 1e-4 * np.asarray(k12)
+    fd = [(float(fwd(plant, k12.at[i].add(eps[i]))) - float(fwd(plant, k12.at[i].add(-eps[i]))))
+          / (2 * eps[i]) for i in range(2)]  # fmt: skip
+    log(f"  grad B={B} {variant}: forward {t_f * 1e3:.1f} ms, value_and_grad {t_g * 1e3:.1f} ms, "
+        f"ratio {t_g / t_f:.2f}; grad {np.asarray(grad)} vs central FD {np.asarray(fd)}")  # fmt: skip
+    return dict(batch=B, variant=variant, settings=GRAD_VARIANTS[variant], t_end=t_end,
+                forward_s=t_f, value_and_grad_s=t_g, ratio=t_g / t_f, loss=float(value),
+                grad=np.asarray(grad).tolist(), grad_fd=fd)  # fmt: skip
+
+
+def bench_grad_large(t_end, batch, repeats, log):
+    """The (k1, k2) rows of ``bench_grad`` at a large batch (1024), default and reverse pass
+    only (the default takes the forward sensitivities in chunks of ``sensitivity.CHUNK``)."""
+    fwd = jax.jit(JaxBench(t_end, jnp.float64).ise_loss)
+    return [grad_k12(t_end, batch, v, fwd, repeats, log) for v in ("default", "reverse pass")]
+
+
 def bench_grad(t_end, batches, repeats, log):
     """Cost of value_and_grad of the (summed) ISE w.r.t. (k1, k2) relative to the forward ISE,
     for each variant of ``GRAD_VARIANTS`` (the forward is the same plain simulation), and of the
@@ -313,26 +341,10 @@ def bench_grad(t_end, batches, repeats, log):
     forward pass of the same function with the same arguments traced (the parameters that are
     not differentiated are constants that XLA folds into the loop); the every-parameter rows
     also give the ratio to the (k1, k2) forward."""
-    out = []
     grad_repeats = max(repeats, 5)
     fwd = jax.jit(JaxBench(t_end, jnp.float64).ise_loss)
-    for B, variant in [(B, v) for v in GRAD_VARIANTS for B in batches]:
-        bench = JaxBench(t_end, jnp.float64, **GRAD_VARIANTS[variant])
-        k12 = jnp.array([120.0, 100.0])
-        vg = jax.jit(jax.value_and_grad(bench.ise_loss, argnums=1))
-        plant = bench.plant(perturbed_plants(B), device=jax.devices()[0])
-        jax.block_until_ready(fwd(plant, k12))
-        value, grad = jax.block_until_ready(vg(plant, k12))
-        t_f, t_g = best_times([lambda p=plant, k=k12: fwd(p, k),
-                               lambda p=plant, k=k12, g=vg: g(p, k)], grad_repeats)  # fmt: skip
-        eps = 1e-4 * np.asarray(k12)
-        fd = [(float(fwd(plant, k12.at[i].add(eps[i]))) - float(fwd(plant, k12.at[i].add(-eps[i]))))
-              / (2 * eps[i]) for i in range(2)]  # fmt: skip
-        out.append(dict(batch=B, variant=variant, settings=GRAD_VARIANTS[variant], t_end=t_end,
-                        forward_s=t_f, value_and_grad_s=t_g, ratio=t_g / t_f, loss=float(value),
-                        grad=np.asarray(grad).tolist(), grad_fd=fd))  # fmt: skip
-        log(f"  grad B={B} {variant}: forward {t_f * 1e3:.1f} ms, value_and_grad {t_g * 1e3:.1f} ms, "
-            f"ratio {t_g / t_f:.2f}; grad {np.asarray(grad)} vs central FD {np.asarray(fd)}")  # fmt: skip
+    out = [grad_k12(t_end, B, variant, fwd, grad_repeats, log)
+           for B, variant in [(B, v) for v in GRAD_VARIANTS for B in batches]]  # fmt: skip
     every = jax.jit(JaxBench(t_end, jnp.float64).ise_every)
     for B, variant in [(B, v) for B in batches for v in ("default", "reverse pass")]:
         bench = JaxBench(t_end, jnp.float64, **GRAD_VARIANTS[variant])
@@ -459,6 +471,7 @@ def main(argv=None):
     compile_info = bench_jax(t_jax, batches, reps, rows, log)
     first = bench_first_call(t_jax, log)
     grads = bench_grad(t_jax, grad_b, reps, log)
+    grads += bench_grad_large(t_jax, 300 if args.quick else 1024, reps, log)
     grads += bench_grad_sampled(t_jax, max(reps, 5), log,
                                 [(lab, names, min(B, max(grad_b))) for lab, names, B in SAMPLED_CASES])  # fmt: skip
     log("NumPy ...")
