@@ -20,7 +20,8 @@ small loops and one more tangent costs little, at batch 64 each tangent costs ab
 pass. Beyond ``max_scalars`` the rule therefore also takes forward sensitivities while
 (scalars) x (batch) stays within ``width``, the batch being the product of the sizes of the
 ``vmap``-s that the rule can see enclosing it (``_batch_size``), and the Jacobian within
-``max_entries`` numbers.
+``max_entries`` numbers. Past ``CHUNK`` members the pass runs in chunks of ``CHUNK``
+(``_in_chunks``): at batch 1024 its per-step working set no longer fits the cache.
 
 The derivatives are those of the function itself in either case (tested against the reverse
 pass to roundoff); the cost moves from the backward pass to the forward one, and the memory of
