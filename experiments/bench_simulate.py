@@ -19,7 +19,8 @@ grid are hoisted once. Measured in one run on this machine:
   by step (one solve per 1 ms step with the memories held);
 - piezojax's first-call compile time and the cost of ``jax.grad`` of the ISE with respect to the
   controller gains (k1, k2) relative to one forward simulation (batch 1, and batch 64 with a
-  summed loss; and batch 1024 for the default and the reverse pass), for the default (forward sensitivities, as for any gradient w.r.t. at most
+  summed loss; batch 1024 for the default and the reverse pass only), for the default
+  (forward sensitivities, as for any gradient w.r.t. at most
   ``SimSettings.forward_sensitivity_max`` scalars or scalars x batch at most
   ``forward_sensitivity_width``), the reverse pass (each step rematerialised), stored
   residuals (``remat_step=False``) and checkpointed blocks (``checkpoint=True``), and of the

@@ -90,8 +90,8 @@ class SimSettings:
     gradient then holds (saved signals) x (scalars) numbers per step instead of the reverse
     pass's ~32; for a batch of more than 256 members (``sensitivity.CHUNK``) the pass runs in
     chunks of 256, whose working set stays in cache (at batch 1024 6.7 -> 3.1 forward passes
-    for two scalars). ``forward_sensitivity_width`` (integer >= 0; ``None``, the default, is 128 in
-    the paper mode and 0 in the sampled mode): more scalars than that still take forward
+    for two scalars). ``forward_sensitivity_width`` (integer >= 0; ``None``, the default, is
+    128 in the paper mode and 0 in the sampled mode): more scalars than that still take forward
     sensitivities while (scalars) x (batch) is at most this width and their Jacobian at most
     2^24 numbers, the batch being the product of the ``vmap`` sizes around ``simulate`` (a
     ``vmap`` of a ``jit``-ed function that calls ``simulate`` is not seen: it counts as 1). At

@@ -18,12 +18,12 @@ from piezojax import (
     SimSettings,
     Squdel,
     parameter_set,
+    sensitivity,
     simulate,
     trajectory_metrics,
 )
 from piezojax.closed_loop import pack_model, prepare
 from piezojax.params import PHYSICAL_NAMES
-from piezojax import sensitivity
 from piezojax.sensitivity import forward_sensitive
 
 
