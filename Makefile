@@ -4,8 +4,10 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 # pytest-xdist workers: most of a test's time is one thread running small XLA loops, so two
-# processes on two cores take about 0.6 of the serial time (8.2 against 13.3 min, 2026-12-18)
+# processes on two cores take about 0.6 of the serial time (8.2 against 13.3 min, 2026-12-18);
+# work stealing evens out the last minutes (8.5 against 9.4 min back to back)
 TEST_WORKERS ?= auto
+XDIST := -n $(TEST_WORKERS) --dist worksteal
 
 .PHONY: demo test test-slow lint bench clean
 
@@ -19,10 +21,10 @@ demo: $(STAMP)
 	$(PY) experiments/reproduce_paper.py --out results/paper --force
 
 test: $(STAMP) lint
-	$(PY) -m pytest -q -n $(TEST_WORKERS)
+	$(PY) -m pytest -q $(XDIST)
 
 test-slow: $(STAMP)
-	$(PY) -m pytest -q -n $(TEST_WORKERS) -m slow
+	$(PY) -m pytest -q $(XDIST) -m slow
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check piezojax tests experiments
