@@ -162,13 +162,13 @@ def _apply(J, y, deps: list[int], bounds, t_parts):
 
 
 def forward_sensitive(fun: Callable, max_scalars: int, sensitivity_fun: Callable | None = None,
-                      *, width: int = 0, max_entries: int = 2**24, chunk: int | None = None,
+                      *, width: int = 0, max_entries: int = 2**24,
                       jvp_for: Callable | None = None):  # fmt: skip
     """``fun(*args)`` with the custom JVP of the module docstring: forward sensitivities when
     the perturbed input scalars n satisfy n <= ``max_scalars``, or n x batch <= ``width`` with
     a Jacobian of at most ``max_entries`` numbers (all batch members together), else the plain
-    JVP. Forward sensitivities for a batch of more than ``chunk`` members (default ``CHUNK``, read
-    when the rule runs) run in chunks of ``chunk`` (``_in_chunks``; 0: never).
+    JVP. Forward sensitivities for a batch of more than ``CHUNK`` members (read when the rule
+    runs; 0: never) run in chunks of ``CHUNK`` (``_in_chunks``).
 
     ``sensitivity_fun`` (same signature and values as ``fun``) is what the forward sensitivities
     differentiate (the closed loop passes a variant whose fusion barriers suit forward mode),
@@ -198,9 +198,8 @@ def forward_sensitive(fun: Callable, max_scalars: int, sensitivity_fun: Callable
             plain = plain_for(tuple(i in live for i in range(len(p_leaves))))
             return jax.jvp(plain, primals, tuple(jax.tree.unflatten(p_tree, dense)))
 
-        chunk_ = CHUNK if chunk is None else chunk
         batch = 1
-        if (n > max_scalars and width > 0) or (0 < n <= max_scalars and chunk_ > 0):
+        if (n > max_scalars and width > 0) or (0 < n <= max_scalars and CHUNK > 0):
             batch = _batch_size(p_leaves)
         if n == 0 or (n > max_scalars and n * batch > width):
             return plain_jvp()
@@ -235,8 +234,8 @@ def forward_sensitive(fun: Callable, max_scalars: int, sensitivity_fun: Callable
         if n > max_scalars and n * batch * sum(y.size for y in shape[0]) > max_entries:
             return plain_jvp()  # the Jacobian would outgrow the memory of the reverse pass
         args = jax.tree.leaves((p_leaves, basis))
-        if 0 < chunk_ < batch:
-            flat = _in_chunks(closed, args, chunk_)
+        if 0 < CHUNK < batch:
+            flat = _in_chunks(closed, args, CHUNK)
         else:
             flat = jaxpr_as_fun(closed)(*args)
         floats, jac, others = jax.tree.unflatten(jax.tree.structure(shape), flat)
