@@ -20,14 +20,17 @@ Subcommands:
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
+import os
 import pathlib
+import signal
 import sys
+import threading
 import time
 import tomllib
 import warnings
 from collections.abc import Callable, Iterator, Sequence
-from contextlib import contextmanager
 from typing import Any
 
 import jax
@@ -36,14 +39,14 @@ import numpy as np
 from . import __version__
 from .closed_loop import SIGNAL_NAMES, SimulationDiverged, simulate
 from .config import Config, ConfigError, load_config
-from .io import OutputExistsError, atomic_path, prepare_output_dir, write_csv, write_json
+from .io import OutputDir, OutputExistsError, discard_all, write_bytes, write_csv, write_json
 from .metrics import trajectory_metrics
 from .xla_flags import use_small_loops
 
 PROG = "piezojax"
 
 #: Exit codes.
-EXIT_OK, EXIT_DIVERGED, EXIT_USAGE = 0, 1, 2
+EXIT_OK, EXIT_DIVERGED, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
 
 
 # --------------------------------------------------------------------------------------------
@@ -89,23 +92,40 @@ def subcommand(name: str, help: str, *arguments: Argument):
     return register
 
 
-CONFIG = arg("config", type=pathlib.Path, metavar="CONFIG.toml", help="the TOML configuration")
-OUT = arg("--out", "-o", type=pathlib.Path, required=True, metavar="DIR",
-          help="output directory (refused if it exists and is not empty, unless --force)")  # fmt: skip
+def path_arg(text: str) -> pathlib.Path:
+    """An argparse ``type`` for paths that refuses the empty string (``Path("")`` is ``.``)."""
+    if not text.strip():
+        raise argparse.ArgumentTypeError("an empty path; give a file or directory name")
+    return pathlib.Path(text)
+
+
+CONFIG = arg("config", type=path_arg, metavar="CONFIG.toml", help="the TOML configuration")
+OUT = arg("--out", "-o", type=path_arg, required=True, metavar="DIR",
+          help="output directory, written when the run is complete (refused if it exists and "
+          "is not empty, unless --force)")  # fmt: skip
 FORCE = arg("--force", action="store_true",
-            help="overwrite a non-empty output directory (its contents are deleted)")  # fmt: skip
+            help="replace an existing output directory that piezojax wrote (never another "
+            "directory, the current one or one that holds an input)")  # fmt: skip
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse with usage errors as one line, like every other error of the CLI."""
+
+    def error(self, message: str):
+        error(f"{message} (see '{self.prog} --help')")
+        raise SystemExit(EXIT_USAGE)
 
 
 def build_parser() -> argparse.ArgumentParser:
     """The parser of ``piezojax`` with one sub-parser per registered subcommand."""
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog=PROG,
         description="Differentiable simulator of a piezoelectric actuator with Bouc-Wen "
         "hysteresis under barrier-Lyapunov saturated force control (Flores & Rakotondrabe, "
         "IEEE L-CSS 2023).",
     )
     parser.add_argument("--version", action="version", version=f"{PROG} {__version__}")
-    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     for cmd in SUBCOMMANDS.values():
         p = sub.add_parser(cmd.name, help=cmd.help, description=cmd.run.__doc__ or cmd.help)
         for a in cmd.arguments:
@@ -132,7 +152,7 @@ def _one_line(message: str) -> str:
     return " ".join(str(message).split())
 
 
-@contextmanager
+@contextlib.contextmanager
 def reported_warnings() -> Iterator[None]:
     """Print each distinct Python warning raised inside the block as one line on stderr, as it
     is raised (so a warning from the configuration appears before the results it qualifies)."""
@@ -169,10 +189,11 @@ def load(path: pathlib.Path) -> Config:
     return load_config(path)
 
 
-def check_output_dir(path: pathlib.Path, force: bool) -> None:
-    """Refuse a non-empty ``path`` (without ``force``) before any work is done; touch nothing."""
-    if path.exists() and not force:
-        prepare_output_dir(path, force=False)  # raises if not empty; a no-op on an empty dir
+def output_dir(args: argparse.Namespace, *inputs: pathlib.Path | None) -> OutputDir:
+    """The staged output directory of ``args.out`` (``args.force``), checked and created before
+    any work is done (``piezojax.io.OutputDir``): the run writes into it and commits it last."""
+    return OutputDir(args.out, force=args.force, inputs=[p for p in inputs if p is not None],
+                     note=f"command: {args.command}\npiezojax: {__version__}\n")  # fmt: skip
 
 
 def _scalar(x) -> Any:
@@ -192,7 +213,7 @@ def run_simulate(args: argparse.Namespace) -> int:
 
     config = load(args.config)
     source = pathlib.Path(args.config).read_bytes()  # copied verbatim into DIR/config.toml
-    check_output_dir(args.out, args.force)
+    staged = output_dir(args, args.config)
     s = config.settings
     start = time.perf_counter()
     traj = simulate(config.params, config.scenario, s)
@@ -201,7 +222,7 @@ def run_simulate(args: argparse.Namespace) -> int:
     ctl = config.params.controller
     metrics = {k: _scalar(v) for k, v in trajectory_metrics(traj, ctl.l).items()}
 
-    out = prepare_output_dir(args.out, force=args.force)
+    out = staged.path
     write_csv(out / "trajectory.csv", signals)
     run = dict(
         command="simulate", config=str(args.config), mode=s.mode, method=s.method, dt=s.dt,
@@ -210,21 +231,22 @@ def run_simulate(args: argparse.Namespace) -> int:
         piezojax_version=__version__, jax_version=jax.__version__,
     )  # fmt: skip
     write_json(out / "metrics.json", dict(metrics, run=run))
-    with atomic_path(out / "config.toml") as tmp:
-        tmp.write_bytes(source)
+    write_bytes(out / "config.toml", source)
     figures = plots.plot_simulation(
         signals, out, l=float(ctl.l), M1=float(ctl.M1), M2=float(ctl.M2),
         title=f"{pathlib.Path(args.config).stem}: {ctl.kind}, {s.mode} mode, {s.method}, "
         f"dt = {s.dt:g} s",
     )  # fmt: skip
+    out = staged.commit()
 
     held = "yes" if metrics["barrier_held"] else (
         f"no (|e| >= l = {float(ctl.l):g} first at t = {metrics['first_violation_time']:.4g} s)"
     )  # fmt: skip
+    after = metrics["max_abs_e_after_1s"]
+    after = f"{after:.6g} mN" if np.isfinite(after) else f"n/a (t_end = {s.t_end:g} s < 1 s)"
     print(f"simulated {s.t_end:g} s of {args.config} ({s.mode} mode, {s.method}, dt = {s.dt:g} s) "
           f"in {wall:.2f} s")  # fmt: skip
-    print(f"  iae = {metrics['iae']:.6g} mN*s, max|e| after 1 s = "
-          f"{metrics['max_abs_e_after_1s']:.6g} mN, barrier held: {held}")  # fmt: skip
+    print(f"  iae = {metrics['iae']:.6g} mN*s, max|e| after 1 s = {after}, barrier held: {held}")
     print(f"  wrote trajectory.csv, metrics.json, config.toml and {len(figures)} figure(s) "
           f"to {out}")  # fmt: skip
     return EXIT_OK
@@ -245,17 +267,9 @@ from . import cli_compare  # noqa: E402,F401  (registers compare)
 # Entry point
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    """Run ``piezojax`` with ``argv`` (default ``sys.argv[1:]``); return the exit code."""
-    parser = build_parser()
-    try:
-        args = parser.parse_args(argv)
-    except SystemExit as exit_:  # --help, --version, or a usage error argparse already printed
-        return exit_.code if isinstance(exit_.code, int) else EXIT_USAGE
-    if getattr(args, "_run", None) is None:
-        parser.print_help(sys.stderr)
-        return EXIT_USAGE
-    use_small_loops()  # XLA:CPU's one-kernel loops, before the first computation (xla_flags)
+def _run(args: argparse.Namespace) -> int:
+    """Run the chosen subcommand and turn its expected failures into one line and an exit code;
+    a staged output directory that was not committed is discarded."""
     try:
         with reported_warnings():
             return args._run(args)
@@ -269,6 +283,60 @@ def main(argv: Sequence[str] | None = None) -> int:
         where = f": {err.filename}" if err.filename else ""
         error(f"{err.strerror or err}{where}")
         return EXIT_USAGE
+    finally:
+        discard_all()
+
+
+def _interrupted() -> None:
+    """Ctrl-C: discard the staged outputs, print one line and end the process with 130 at once.
+
+    The process ends with ``os._exit``: the worker thread may be inside XLA (compiling or
+    running), where neither a Python exception nor the interpreter's shutdown can stop it safely
+    (a normal exit there can crash in XLA's threads)."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        discard_all(closing=True)
+        for stream in (sys.stdout, sys.stderr):
+            with contextlib.suppress(Exception):
+                stream.flush()
+        tty = getattr(sys.stderr, "isatty", lambda: False)()
+        print(("\n" if tty else "") + f"{PROG}: error: interrupted", file=sys.stderr, flush=True)
+    finally:
+        os._exit(EXIT_INTERRUPTED)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run ``piezojax`` with ``argv`` (default ``sys.argv[1:]``); return the exit code.
+
+    The subcommand runs in a worker thread while the main thread waits for it, so that Ctrl-C is
+    handled at once, whatever the worker is doing (``_interrupted``)."""
+    parser = build_parser()
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exit_:  # --help, --version, or a usage error already printed
+        return exit_.code if isinstance(exit_.code, int) else EXIT_USAGE
+    if getattr(args, "_run", None) is None:
+        parser.print_help(sys.stderr)
+        return EXIT_USAGE
+    use_small_loops()  # XLA:CPU's one-kernel loops, before the first computation (xla_flags)
+    if threading.current_thread() is not threading.main_thread():
+        return _run(args)  # no signals to handle off the main thread
+    result: list[int] = []
+    failure: list[BaseException] = []
+
+    def work() -> None:
+        try:
+            result.append(_run(args))
+        except BaseException as err:  # an unexpected error: re-raised in the main thread
+            failure.append(err)
+
+    worker = threading.Thread(target=work, name=f"{PROG}-{args.command}", daemon=True)
+    try:
+        worker.start()
+        while worker.is_alive():
+            worker.join(0.05)
     except KeyboardInterrupt:
-        error("interrupted")
-        return 130
+        _interrupted()
+    if failure:
+        raise failure[0]
+    return result[0]

@@ -21,14 +21,13 @@ import pathlib
 import jax
 
 from . import __version__
-from .cli import EXIT_OK, FORCE, OUT, arg, check_output_dir, subcommand
+from .cli import EXIT_OK, FORCE, OUT, arg, output_dir, path_arg, subcommand
 from .compare import compare_models, load_compare_config, save_comparison, table_markdown
 from .fit_config import peek_fit_dtype
-from .io import prepare_output_dir
 
-CONFIGS = arg("configs", type=pathlib.Path, nargs="+", metavar="CONFIG.toml",
+CONFIGS = arg("configs", type=path_arg, nargs="+", metavar="CONFIG.toml",
               help="a compare file ([compare] table) or one or more fit configurations")  # fmt: skip
-DATA = arg("--data", type=pathlib.Path, metavar="FILE.csv",
+DATA = arg("--data", type=path_arg, metavar="FILE.csv",
            help="the record (overrides the configs' [data] file)")  # fmt: skip
 
 
@@ -48,13 +47,19 @@ def run_compare(args: argparse.Namespace) -> int:
     if args.data is not None:
         spec = dataclasses.replace(spec, data=args.data)
     record = spec.entries[0].config.record(spec.data, window=False)
-    check_output_dir(args.out, args.force)
+    staged = output_dir(
+        args,
+        *args.configs,
+        spec.data or spec.entries[0].config.data.file,
+        *(e.path for e in spec.entries),
+    )
     result = compare_models(spec, record)
-    out = prepare_output_dir(args.out, force=args.force)
+    out = staged.path
     extra = dict(configs=[str(p) for p in args.configs], data=str(spec.data or
                  spec.entries[0].config.data.file), piezojax_version=__version__,
                  jax_version=jax.__version__)  # fmt: skip
     figs = save_comparison(result, out, extra)
+    out = staged.commit()
     print(table_markdown(result), end="")
     t0, t1 = result["test_window"]
     print(f"lowest held-out NRMSE ({t0:g} <= t < {t1:g} s): {result['best']}")

@@ -26,15 +26,15 @@ import jax
 import numpy as np
 
 from . import __version__
-from .cli import CONFIG, EXIT_OK, FORCE, OUT, arg, check_output_dir, subcommand
+from .cli import CONFIG, EXIT_OK, FORCE, OUT, arg, output_dir, path_arg, subcommand
 from .config import ConfigError
 from .fit_config import load_fit_config, peek_fit_dtype
 from .id_models import get_model
 from .identify import fit, predict
-from .io import atomic_path, prepare_output_dir, write_csv, write_json
+from .io import write_bytes, write_csv, write_json
 from .records import load_record, unit_factor
 
-DATA = arg("--data", type=pathlib.Path, metavar="FILE.csv",
+DATA = arg("--data", type=path_arg, metavar="FILE.csv",
            help="the record to fit (overrides the config's [data] file)")  # fmt: skip
 
 
@@ -57,7 +57,7 @@ def run_fit(args: argparse.Namespace) -> int:
     path = args.data or d.file
     rec = cfg.record(path)
     model_units = dict(time="s", input=cfg.model.input_unit, output=cfg.model.output_unit)
-    check_output_dir(args.out, args.force)
+    staged = output_dir(args, args.config, path)
 
     res = fit(cfg.model, [rec], cfg.specs, cfg.options)
     o = cfg.options
@@ -76,21 +76,21 @@ def run_fit(args: argparse.Namespace) -> int:
         summary["physical_params"] = cfg.model.physical(res.scalar_params(), u0=float(rec.u[0]))
     summary.update(settings=settings, piezojax_version=__version__, jax_version=jax.__version__)
 
-    out = prepare_output_dir(args.out, force=args.force)
+    out = staged.path
     write_json(out / "fit.json", summary)
     back = {r: 1.0 / unit_factor(d.units[r], model_units[r]) for r in model_units}
     write_csv(out / "prediction.csv", {
         d.time: rec.t * back["time"], d.input: rec.u * back["input"],
         d.output: rec.y * back["output"], f"{d.output}_model": y_sim * back["output"],
     })  # fmt: skip
-    with atomic_path(out / "config.toml") as tmp:
-        tmp.write_bytes(source)
+    write_bytes(out / "config.toml", source)
     units = model_units
     figs = fit_plots.plot_fit(
         rec.t, rec.u, rec.y, y_sim, out, mask=mask, title=pathlib.Path(args.config).stem,
         input_label=f"{cfg.model.input_name} [{units['input']}]",
         output_label=f"{cfg.model.output_name} [{units['output']}]",
     )  # fmt: skip
+    out = staged.commit()
 
     print(f"fitted model '{cfg.model.name}' to {path} ({rec.t.size} samples) in "
           f"{res.wall_time_s:.1f} s: {res.message}")  # fmt: skip
@@ -109,14 +109,27 @@ def run_fit(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
-PRED_OUT = arg("--out", "-o", type=pathlib.Path, required=True, metavar="PRED.csv",
+PRED_OUT = arg("--out", "-o", type=path_arg, required=True, metavar="PRED.csv",
                help="the predicted output (refused if it exists, unless --force)")  # fmt: skip
 FORCE_FILE = arg("--force", action="store_true", help="overwrite PRED.csv if it exists")
 
 
+def _check_prediction_path(args: argparse.Namespace) -> None:
+    """Refuse a PRED.csv that exists (without --force), is a directory, or is an input."""
+    out = pathlib.Path(args.out).resolve()
+    for item in (args.fit_json, args.data):
+        if pathlib.Path(item).resolve() == out:
+            raise ConfigError(f"--out {args.out} is an input of this run ({item}); "
+                              "give another file name")  # fmt: skip
+    if out.is_dir():
+        raise ConfigError(f"--out {args.out} is a directory; give a file name such as pred.csv")
+    if out.exists() and not args.force:
+        raise ConfigError(f"{args.out} exists; pass --force to overwrite it")
+
+
 @subcommand("predict", "free-run a fitted model on a new input record",
-            arg("fit_json", type=pathlib.Path, metavar="FIT.json", help="a fit's fit.json"),
-            arg("--data", type=pathlib.Path, required=True, metavar="INPUT.csv",
+            arg("fit_json", type=path_arg, metavar="FIT.json", help="a fit's fit.json"),
+            arg("--data", type=path_arg, required=True, metavar="INPUT.csv",
                 help="the input record (output column optional)"),
             PRED_OUT, FORCE_FILE)  # fmt: skip
 def run_predict(args: argparse.Namespace) -> int:
@@ -133,8 +146,7 @@ def run_predict(args: argparse.Namespace) -> int:
     except (KeyError, TypeError) as err:
         raise ConfigError(f"{args.fit_json}: not a piezojax fit.json (missing key {err})") from None
     _enable_x64(s.get("dtype", "float64"))
-    if args.out.exists() and not args.force:
-        raise ConfigError(f"{args.out} exists; pass --force to overwrite it")
+    _check_prediction_path(args)
     missing = [n for n in model.param_names if n not in params]
     if missing:
         raise ConfigError(f"{args.fit_json}: params lack {', '.join(missing)}")

@@ -30,12 +30,12 @@ from .cli import (
     FORCE,
     OUT,
     arg,
-    check_output_dir,
+    output_dir,
     peek_dtype,
     subcommand,
 )
 from .config import ConfigError
-from .io import atomic_path, prepare_output_dir, write_csv, write_json
+from .io import write_bytes, write_csv, write_json
 
 LIMIT = arg("--limit", type=int, default=None, metavar="N",
             help="evaluate only the first N scenarios (a quick look at a large sweep)")  # fmt: skip
@@ -80,8 +80,7 @@ def _read_raw(path: pathlib.Path) -> tuple[dict, bytes]:
 
 
 def _copy_config(out: pathlib.Path, source: bytes) -> None:
-    with atomic_path(out / "config.toml") as tmp:
-        tmp.write_bytes(source)
+    write_bytes(out / "config.toml", source)
 
 
 @subcommand("sweep", "Monte Carlo / grid robustness sweep from a TOML config", CONFIG, OUT,
@@ -109,8 +108,7 @@ def run_sweep_command(args: argparse.Namespace) -> int:
         raise ConfigError(f"--limit must be >= 1, got {args.limit}")
     _initialize_distributed(args)
     writer = jax.process_index() == 0
-    if writer:
-        check_output_dir(args.out, args.force)
+    staged = output_dir(args, args.config) if writer else None
     s = config.settings
     progress = not args.no_progress and sys.stderr.isatty()
     result = run_sweep(spec, config.params, config.scenario, s, progress=progress,
@@ -121,7 +119,7 @@ def run_sweep_command(args: argparse.Namespace) -> int:
     summary["run"].update(n_processes=jax.process_count(), config=str(args.config), mode=s.mode, method=s.method, dt=s.dt,
                           dtype=config.dtype, piezojax_version=__version__,
                           jax_version=jax.__version__)  # fmt: skip
-    out = prepare_output_dir(args.out, force=args.force)
+    out = staged.path
     cols = {k: np.asarray(v, dtype=float) for k, v in result.columns.items()}
     write_csv(out / "sweep.csv", cols, precision=12)
     write_json(out / "summary.json", summary)
@@ -142,6 +140,7 @@ def run_sweep_command(args: argparse.Namespace) -> int:
         trajs.append((f"#{int(i)}: max|e| = {result.columns['max_abs_e'][i]:.3g}",
                       {k: np.asarray(v) for k, v in tr.signals.items()}))  # fmt: skip
     sweep_plots.plot_worst_trajectories(trajs, l, out / "worst.png")
+    out = staged.commit()
 
     o, run = summary["overall"], summary["run"]
     lo, hi = o["p_barrier_held_95ci"]
@@ -210,7 +209,7 @@ def run_attack_command(args: argparse.Namespace) -> int:
 
     raw, source = _read_raw(args.config)
     config, spec, do_random = parse_attack_config(raw)
-    check_output_dir(args.out, args.force)
+    staged = output_dir(args, args.config)
     p, sc, s = config.params, config.scenario, config.settings
     budget = spec.starts * spec.iterations
 
@@ -224,7 +223,7 @@ def run_attack_command(args: argparse.Namespace) -> int:
     if do_random:
         res_r = bisect(lambda b: random_search(p, sc, s, spec, b, budget), spec, log("random"))
 
-    out = prepare_output_dir(args.out, force=args.force)
+    out = staged.path
     l = float(p.controller.l)
 
     def strip(res):
@@ -256,6 +255,7 @@ def run_attack_command(args: argparse.Namespace) -> int:
         hist += [dict(r, method="random") for r in res_r["history"]]
     sweep_plots.plot_bisection(hist, out / "bisection.png")
     files += ["worst_disturbance.csv", "worst.png", "bisection.png"]
+    out = staged.commit()
     print(f"  smallest bound that breaks |e| < l: attack {res_a['threshold']:.4g} mN/s"
           + ("" if res_r is None else f", random search {res_r['threshold']:.4g} mN/s")
           + f"; wrote {', '.join(files)} to {out}")  # fmt: skip

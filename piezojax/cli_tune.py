@@ -19,9 +19,9 @@ import jax
 import numpy as np
 
 from . import __version__
-from .cli import CONFIG, EXIT_OK, FORCE, OUT, check_output_dir, subcommand, warn
+from .cli import CONFIG, EXIT_OK, FORCE, OUT, output_dir, subcommand, warn
 from .cli_sweep import NO_PROGRESS, _copy_config, _read_raw
-from .io import prepare_output_dir, write_json, write_text
+from .io import write_json, write_text
 
 
 def tuned_toml(raw: dict, result) -> str:
@@ -53,7 +53,7 @@ def run_tune_command(args: argparse.Namespace) -> int:
 
     raw, source = _read_raw(args.config)
     config, spec, _ = parse_tune_config(raw)
-    check_output_dir(args.out, args.force)
+    staged = output_dir(args, args.config)
     s = config.settings
     progress = not args.no_progress and sys.stderr.isatty()
     t0 = time.perf_counter()
@@ -61,7 +61,7 @@ def run_tune_command(args: argparse.Namespace) -> int:
     result = tune(spec, config.params, config.scenario, s, progress=progress, log=warn,
                   sets=sets)  # fmt: skip
     text = tuned_toml(raw, result)
-    out = prepare_output_dir(args.out, force=args.force)
+    out = staged.path
     l = float(config.params.controller.l)
     test = result.metrics["test"]
     report = dict(
@@ -104,6 +104,7 @@ def run_tune_command(args: argparse.Namespace) -> int:
     tr = [trajectory(p, d, s, spec).signals for p in (config.params, result.params_tuned)]
     tune_plots.plot_trajectory_pair(*tr, l, out / "trajectory.png",
                                     title=f"{name}: test scenario {i} (median ISE before)")  # fmt: skip
+    out = staged.commit()
     b, a = test["before"], test["after"]
     print(f"tuned {', '.join(spec.gains.names)} in {result.wall_time_s:.1f} s; test set "
           f"({spec.n_test}): mean ISE {b['mean_ise']:.4g} -> {a['mean_ise']:.4g} mN^2 s, "

@@ -133,7 +133,9 @@ def test_figures_are_written(short_run):
 
 
 def test_no_temporary_files_left(short_run):
-    assert not [p for p in short_run["out"].iterdir() if p.name.startswith(".")]
+    hidden = [p.name for p in short_run["out"].iterdir() if p.name.startswith(".")]
+    assert hidden == [".piezojax-output"]  # the marker of a directory piezojax wrote
+    assert not [p for p in short_run["out"].parent.iterdir() if p.name.startswith(".")]
 
 
 # --------------------------------------------------------------------------------------------
@@ -143,15 +145,16 @@ def test_no_temporary_files_left(short_run):
 def test_existing_output_dir_needs_force(tmp_path):
     config = paper_variant(tmp_path, "short.toml", SHORT)
     out = tmp_path / "out"
-    out.mkdir()
-    (out / "old.txt").write_text("keep me")
+    rc, _, stderr = run("simulate", config, "--out", out)
+    assert rc == 0, stderr
+    (out / "old.txt").write_text("from the previous run")
     rc, stdout, stderr = run("simulate", config, "--out", out)
     assert rc == 2 and stdout == ""
     assert_one_error_line(stderr, "--force", str(out))
-    assert (out / "old.txt").read_text() == "keep me"  # nothing touched
+    assert (out / "old.txt").is_file()  # nothing touched
     rc, stdout, stderr = run("simulate", config, "--out", out, "--force")
     assert rc == 0, stderr
-    assert not (out / "old.txt").exists()
+    assert not (out / "old.txt").exists()  # a directory piezojax wrote is replaced whole
     assert (out / "trajectory.csv").is_file() and (out / "metrics.json").is_file()
 
 
