@@ -189,12 +189,19 @@ def _staged(parent: pathlib.Path, name: str) -> list[pathlib.Path]:
     return [p for p in parent.glob(f".{name}.*{STAGING_SUFFIX}") if p.is_dir()]
 
 
-@pytest.mark.parametrize("moment", ["compiling", "writing"])
-def test_ctrl_c_exits_130_and_leaves_nothing(tmp_path, moment):
-    # "compiling": as soon as the staging directory exists, i.e. while JAX traces and compiles;
-    # "writing": once the first output file is in it, i.e. while the figures are drawn.
-    config = paper_variant(tmp_path, "short.toml", SHORT)
-    cmd = [sys.executable, "-m", "piezojax", "simulate", str(config), "--out", "out"]
+@pytest.mark.parametrize(
+    "command, moment", [("simulate", "compiling"), ("simulate", "writing"), ("sweep", "compiling")]
+)
+def test_ctrl_c_exits_130_and_leaves_nothing(tmp_path, command, moment):
+    # "compiling": as soon as the staging directory exists, i.e. while JAX traces and compiles
+    # (where a KeyboardInterrupt used to end in a segmentation fault); "writing": once the first
+    # output file is in it, i.e. while the figures are drawn.
+    if command == "simulate":
+        config = paper_variant(tmp_path, "short.toml", SHORT)
+    else:
+        config = tmp_path / "sweep.toml"
+        config.write_text((ROOT / "configs" / "sweep_throughput.toml").read_text())
+    cmd = [sys.executable, "-m", "piezojax", command, str(config), "--out", "out"]
 
     def ready():
         staged = _staged(tmp_path, "out")
