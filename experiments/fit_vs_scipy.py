@@ -6,7 +6,8 @@ free-run simulation, the same unconstrained scaled coordinates) and the same sta
 - ``benchmark``: the Bouc-Wen benchmark fit of result 2 (configs/fit_boucwen_benchmark.toml,
   periods 1-2, generic start, 9 free parameters);
 - ``force``: the noise-free parameter recovery of result 1, set 1 (force model, multisine
-  voltage, 8 free parameters, started from the model's generic default guess).
+  voltage, 8 free parameters, started from the model's generic default guess; the data are the
+  physical plant's force, ``fit_force_recovery.plant_force``).
 
 Optimisers: piezojax (Levenberg-Marquardt, exact forward-mode Jacobian, one start, no Adam warm
 start); scipy ``least_squares`` (``trf``, 2-point finite differences, ``x_scale="jac"``, the
@@ -43,7 +44,7 @@ from scipy.optimize import least_squares  # noqa: E402
 
 from piezojax.fit_config import load_fit_config  # noqa: E402
 from piezojax.id_models import FORCE, force_combinations  # noqa: E402
-from piezojax.identify import FitOptions, Record, _Problem, _statistics, fit, predict  # noqa: E402
+from piezojax.identify import FitOptions, Record, _Problem, _statistics, fit  # noqa: E402
 from piezojax.io import prepare_output_dir, write_json  # noqa: E402
 from piezojax.params import force_coefficients, parameter_set  # noqa: E402
 
@@ -60,13 +61,13 @@ def benchmark_problem():
 
 
 def _force_problem():
-    from fit_force_recovery import voltage
+    from fit_force_recovery import plant_force, voltage
 
     t = np.arange(0, 10.0, 2e-3)
     u = voltage(t)
     c = force_coefficients(parameter_set(1))
     truth = dict(force_combinations(c), delta=0.0, f0=0.5, h0=0.3 * float(c.a5))
-    y = predict(FORCE, truth, Record(t, u))
+    y = plant_force(c, t, u, f0=truth["f0"], h0=0.3)  # the physical plant (result 1)
     opts = FitOptions(progress=False, starts=1, warm_start_steps=0, max_iterations=200)
     return FORCE, [Record(t, u, y)], {}, opts, truth
 

@@ -21,12 +21,13 @@ from __future__ import annotations
 import argparse
 import json
 import pathlib
+import warnings
 
 import jax
 import numpy as np
 
 from . import __version__
-from .cli import CONFIG, EXIT_OK, FORCE, OUT, arg, output_dir, path_arg, subcommand
+from .cli import CONFIG, EXIT_OK, FORCE, OUT, arg, error, output_dir, path_arg, subcommand
 from .config import ConfigError
 from .fit_config import load_fit_config, peek_fit_dtype
 from .id_models import get_model
@@ -47,7 +48,9 @@ def _enable_x64(dtype: str) -> None:
 def run_fit(args: argparse.Namespace) -> int:
     """Fit the model described by CONFIG.toml to a record (``--data`` or the config's file) and
     write DIR/fit.json (parameters, error bars, correlation, rmse, nrmse, gauge, ...),
-    DIR/prediction.csv, DIR/config.toml and the figures output.png, residual.png, loop.png."""
+    DIR/prediction.csv, DIR/config.toml and the figures output.png, residual.png, loop.png.
+    A fit that did not converge writes them too (fit.json has converged = false and the reason
+    in message) and exits 1 with one error line."""
     from . import fit_plots
 
     _enable_x64(peek_fit_dtype(args.config))
@@ -59,7 +62,10 @@ def run_fit(args: argparse.Namespace) -> int:
     model_units = dict(time="s", input=cfg.model.input_unit, output=cfg.model.output_unit)
     staged = output_dir(args, args.config, path)
 
-    res = fit(cfg.model, [rec], cfg.specs, cfg.options)
+    with warnings.catch_warnings():
+        # non-convergence is reported below as the command's one error line, not as a warning
+        warnings.filterwarnings("ignore", message="the fit did not converge")
+        res = fit(cfg.model, [rec], cfg.specs, cfg.options)
     o = cfg.options
     y_sim = predict(cfg.model, res.scalar_params(), rec, method=o.method, substeps=o.substeps,
                     sampling=o.sampling)  # fmt: skip
@@ -103,10 +109,30 @@ def run_fit(args: argparse.Namespace) -> int:
         se = res.std_errors.get(n)
         print(f"  | {n} | {v:.6g} | {'fixed' if se is None else f'{se:.3g}'} |")
     if "physical_params" in summary:
-        phys = ", ".join(f"{k} = {v:.6g}" for k, v in summary["physical_params"].items())
+        phys = ", ".join(f"{k} = {_number(v)}" for k, v in summary["physical_params"].items())
         print(f"  physical parameters (no error bars): {phys}")
     print(f"  wrote fit.json, prediction.csv, config.toml and {len(figs)} figure(s) to {out}")
+    if not res.converged:
+        # Decision: a fit that did not converge still writes its outputs (fit.json with
+        # "converged": false and the reason in "message"), so that it can be inspected or
+        # restarted from; the command then says so in one line and exits 1.
+        error(f"{res.message} (fit.json written with converged = false to {out})")
+        return EXIT_NOT_CONVERGED
     return EXIT_OK
+
+
+#: Exit code of a fit that did not converge (its outputs are written).
+EXIT_NOT_CONVERGED = 1
+
+
+def _number(v) -> str:
+    """A physical parameter for the report: a number, or a list of numbers (the
+    Prandtl-Ishlinskii model's thresholds and weights)."""
+    if isinstance(v, (list, tuple, np.ndarray)):
+        return "[" + ", ".join(_number(x) for x in v) + "]"
+    if isinstance(v, (int, float, np.floating, np.integer)):
+        return f"{v:.6g}"
+    return str(v)
 
 
 PRED_OUT = arg("--out", "-o", type=path_arg, required=True, metavar="PRED.csv",

@@ -97,7 +97,10 @@ def load_compare_config(paths: Sequence[str | pathlib.Path]) -> CompareSpec:
     raws = []
     for p in paths:
         try:
-            raws.append(tomllib.loads(p.read_text()))
+            raws.append(tomllib.loads(p.read_text(encoding="utf-8")))
+        except UnicodeDecodeError as err:
+            raise ConfigError(f"{p}: not a UTF-8 text file (byte {err.start} cannot be decoded); "
+                              "a compare or fit configuration is TOML text") from None  # fmt: skip
         except tomllib.TOMLDecodeError as err:
             raise ConfigError(f"{p}: not valid TOML: {err}") from None
     if len(paths) == 1 and "compare" in raws[0]:
@@ -149,7 +152,8 @@ def load_compare_config(paths: Sequence[str | pathlib.Path]) -> CompareSpec:
         try:
             cfg = load_fit_config(f)
         except ConfigError as err:
-            raise ConfigError(f"{f}: {err}") from None
+            msg = str(err)  # named once: load_fit_config's file errors start with the path
+            raise ConfigError(msg if msg.startswith(f"{f}: ") else f"{f}: {msg}") from None
         entries.append(ModelEntry(labels[i] if labels else f.stem, cfg, f))
     names = [e.label for e in entries]
     if len(set(names)) != len(names):

@@ -233,7 +233,10 @@ def load_fit_config(path: str | pathlib.Path) -> FitConfig:
     """Read and validate a fit configuration file."""
     path = pathlib.Path(path)
     try:
-        raw = tomllib.loads(path.read_text())
+        raw = tomllib.loads(path.read_text(encoding="utf-8"))
+    except UnicodeDecodeError as err:
+        raise ConfigError(f"{path}: not a UTF-8 text file (byte {err.start} cannot be decoded); "
+                          "a fit configuration is TOML text") from None  # fmt: skip
     except tomllib.TOMLDecodeError as err:
         raise ConfigError(f"{path}: not valid TOML: {err}") from None
     return parse_fit_config(raw, base=path.resolve().parent)

@@ -17,7 +17,8 @@ puts the classical model ($B|u| \ll 1$, the quadratic-hysteresis limit $A \to \i
   $\alpha_2 \rho' + \alpha_1 \rho = k u + q$,
   $q' = U\,(a\,|u'|\,s|s|^{n-1} + g\,u'\,|s|^n)$,
 
-  $a = B_n A^n U^{n-1}$, $g = \Gamma_n A^n U^{n-1}$ [µm/V²], $B = a/A$ [1/V]; at $n = 1$ this
+  $a = B_n |A|^{n-1} A\,U^{n-1}$, $g = \Gamma_n |A|^n U^{n-1}$ [µm/V²], $B = a/A$ [1/V]
+  ($A^n U^{n-1}$ both, for the physical $A > 0$); at $n = 1$ this
   is ``displacement`` exactly. With $h$'s unit fixed by the output equation, $n$ adds no gauge.
   $|s|^{n-1}$ is ``bouc_wen.abs_power_m1`` (double where): value and gradient with respect to
   $n$ stay finite at $s = 0$ ($h = 0$).
@@ -103,7 +104,7 @@ def _classical_q_rate(p, q, u, du):
 _BW_SPECS = DISPLACEMENT_SPECS
 _BW_NAMES = tuple(s.name for s in _BW_SPECS)
 _BW_GAUGE = ("alpha1 = 1 and unit coefficient of h (h in um), loop form q = A u - h: k = d_p - A, "
-             "a = A B, g = A Gamma, B (as model 'displacement')")  # fmt: skip
+             "a = A B, g = |A| Gamma, B (as model 'displacement')")  # fmt: skip
 
 
 def _classical_physical(p: Mapping[str, float], u0: float = 0.0) -> dict[str, float]:
@@ -127,14 +128,22 @@ def _gbw_field(p, x, w):
 
 def gbw_physical(p: Mapping[str, float], u0: float = 0.0) -> dict[str, float]:
     r"""Physical parameters of a ``displacement_gbw`` fit: $A = a/B$, $d_p = k + A$,
-    $B_n = a/(A^n U^{n-1})$, $\Gamma_n = g/(A^n U^{n-1})$ [µm$^{1-n}$/V], $n$,
-    $h(0) = A u_0 - q_0$."""
+    $B_n = a/(|A|^{n-1} A\,U^{n-1})$, $\Gamma_n = g/(|A|^n U^{n-1})$ [µm$^{1-n}$/V], $n$,
+    $h(0) = A u_0 - q_0$ (classical ``displacement_physical`` at $n = 1$).
+
+    With $h = A U s$: $|h|^{n-1} h = |A|^{n-1} A\,U^n s|s|^{n-1}$ and
+    $|h|^n = |A|^n U^n |s|^n$, so $a = B_n |A|^{n-1} A\,U^{n-1}$ and
+    $g = \Gamma_n |A|^n U^{n-1}$, for either sign of $A$."""
     B, a, n = float(p["B"]), float(p["a"]), float(p["n"])
     A = a / B if B != 0 else math.copysign(math.inf, a)
-    scale = A**n * U_REF ** (n - 1) if math.isfinite(A) else math.inf
+    if math.isfinite(A):
+        g_scale = abs(A) ** n * U_REF ** (n - 1)
+        b_scale = g_scale / abs(A) * A
+    else:
+        g_scale = b_scale = math.inf
     return dict(alpha1=float(p["alpha1"]), alpha2=float(p["alpha2"]), d_p=float(p["k"]) + A,
-                A=A, B=a / scale, Gamma=float(p["g"]) / scale, n=n,
-                h0=A * u0 - _scalar(p["q0"]))  # fmt: skip
+                A=A, B=a / b_scale, Gamma=float(p["g"]) / g_scale, n=n,
+                h0=A * u0 - _scalar(p["q0"]) if u0 else -_scalar(p["q0"]))  # fmt: skip
 
 
 DISPLACEMENT_GBW = _displacement_model(
@@ -143,8 +152,8 @@ DISPLACEMENT_GBW = _displacement_model(
     vector_field=_gbw_field,
     **LOOP_FORM_STATES,
     defaults=(*_BW_SPECS, ParamSpec("n", 1.0, 0.25, 4.0)),
-    gauge=_BW_GAUGE + "; exponent n with s = (u - (B/a) q)/U, U = 100 V fixed: a = B_n A^n "
-    "U^(n-1), g = Gamma_n A^n U^(n-1), B = a/A (h in um fixes the scale: no gauge in n)",
+    gauge=_BW_GAUGE + "; exponent n with s = (u - (B/a) q)/U, U = 100 V fixed: a = B_n |A|^(n-1) "
+    "A U^(n-1), g = Gamma_n |A|^n U^(n-1), B = a/A (h in um fixes the scale: no gauge in n)",
     physical=gbw_physical,
 )
 

@@ -5,21 +5,24 @@ map, an initial state built from parameters, a parameter spec (defaults: initial
 bounds), how the input is sampled between samples, and the gauge that makes the parameters
 unique. The engine knows none of this; adding a model is writing one more such instance.
 
-Gauges (SPEC §7). A Bouc-Wen state can be rescaled, $h \to c\,h$, together with $A \to cA$,
-$\Gamma \to \Gamma/c$ and every coefficient that multiplies $h$ divided by $c$, without changing
-the output. Each model below is written in a form where that freedom (and every other one) is
-already removed, and its ``gauge`` string says how:
+Gauges (SPEC §7). A Bouc-Wen state can be rescaled, $h \to c\,h$, together with $A \to cA$ and
+every coefficient that multiplies $h$ divided by $c$, without changing the output; $B$ and
+$\Gamma$ do not change, because $\Gamma u' |c h| = c\,\Gamma u' |h|$ for $c > 0$. Each model
+below is written in a form where that freedom (and every other one) is already removed, and its
+``gauge`` string says how:
 
 - ``force`` (SPEC §1, the force model in contact): normalised hysteresis $\tilde h = a_5 h$
   [mN/s] and the physical relation $a_4/a_5 = c_{ob}/k_{ob} = a_2/a_3$, so that
 
   $f' = -a_1 f + a_2 u' + a_3 u - (a_2/a_3)\,\tilde h' - \tilde h + \delta$,
-  $\tilde h' = \tilde A u' - B |u'| \tilde h - \tilde\Gamma u' |\tilde h|$,
+  $\tilde h' = \tilde A u' - B |u'| \tilde h - \Gamma u' |\tilde h|$,
 
-  with $\tilde A = a_5 A$ [mN/(V·s)], $\tilde\Gamma = \Gamma / a_5$ [s/(mN·V)]. The six model
-  parameters $(a_1, a_2, a_3, \tilde A, B, \tilde\Gamma)$ are the identifiable combinations of
-  the nine physical ones (three gauges); ``force_physical`` maps them back once three physical
-  parameters are fixed (default $\alpha_1 = 1$, $c_{ob} = 1$ and $d_p$).
+  with $\tilde A = a_5 A$ [mN/(V·s)] and $B$, $\Gamma$ [1/V] those of the physical law (the
+  rescaling by $a_5 > 0$ leaves them unchanged). The six model parameters
+  $(a_1, a_2, a_3, \tilde A, B, \Gamma)$ are the identifiable combinations of the nine physical
+  ones (three gauges); ``force_physical`` maps them back once three physical parameters are
+  fixed (default $\alpha_1 = 1$, $c_{ob} = 1$ and $d_p$). The parameter that holds $\Gamma$
+  keeps the name ``Gammahat`` that configurations and fit.json files use.
 - ``displacement`` (free motion, $F = 0$): $\alpha_2 \rho' + \alpha_1 \rho = d_p u - h$ with
   $\alpha_1 = 1$ fixed (the equation's scale) and unit coefficient of $h$ (so $h$ is in µm),
   written in the *loop form* $q = A u - h$ (the part of $h$ not proportional to $u$):
@@ -27,14 +30,14 @@ already removed, and its ``gauge`` string says how:
   $\alpha_2 \rho' + \alpha_1 \rho = k u + q$,
   $q' = a |u'| u - B |u'| q + g\,u' \,|u - (B/a)\, q|$,
 
-  with $k = d_p - A$ [µm/V] (the net gain), $a = A B$ and $g = A \Gamma$ [µm/V²] (loop width
-  and loop curvature) and $B$ [1/V] (how fast the loop saturates and forgets its start). This
-  is the classical model exactly ($A = a/B$, $d_p = k + a/B$, $\Gamma = g B/a$,
-  ``displacement_physical``), but it stays regular where the data put it: on the measured
-  actuator $B |u|$ is small over the loop, and in $(d_p, A, B, \Gamma)$ the least-squares
-  valley runs to $A, d_p \to \infty$, $B, \Gamma \to 0$ with $d_p - A$, $AB$, $A\Gamma$ held —
-  a point at infinity there, the finite point $B = 0$ here (the quadratic-hysteresis limit
-  $q' = a|u'|u + g u'|u|$). The measured output is $\rho + \rho_{\rm off}$ (sensor offset). The
+  with $k = d_p - A$ [µm/V] (the net gain), $a = A B$ and $g = |A|\,\Gamma$ [µm/V²] (loop width
+  and loop curvature; $|A|$ because $\Gamma u'|A u - q| = \Gamma |A|\,u'|u - q/A|$) and $B$
+  [1/V] (how fast the loop saturates and forgets its start). This is the classical model
+  exactly ($A = a/B$, $d_p = k + a/B$, $\Gamma = g/|A|$, ``displacement_physical``), but it
+  stays regular where the data put it: on the measured actuator $B |u|$ is small over the
+  loop, and in $(d_p, A, B, \Gamma)$ the least-squares valley runs to $A, d_p \to \infty$,
+  $B, \Gamma \to 0$ with $d_p - A$, $AB$, $A\Gamma$ held — a point at infinity there, the
+  finite point $B = 0$ here (the quadratic-hysteresis limit $q' = a|u'|u + g u'|u|$). The measured output is $\rho + \rho_{\rm off}$ (sensor offset). The
   initial state is $(\rho_0, q_0)$, $q_0 = A u(0) - h(0)$: either $q_0 = 0$ after a
   zero-voltage lead-in (the offset absorbs $-h(0)$; fixed by default), or both fitted when the
   record starts mid-loop.
@@ -93,8 +96,9 @@ FORCE = Model(
     ),
     gauge=(
         "normalised hysteresis h_tilde = a5*h [mN/s] with a4/a5 = a2/a3 (physical relation "
-        "c_ob/k_ob); fitted Ahat = a5*A, Gammahat = Gamma/a5, h0 = a5*h(0); the nine physical "
-        "parameters have three gauges, fixed by alpha1, c_ob, d_p in force_physical()"
+        "c_ob/k_ob); fitted Ahat = a5*A, B, Gammahat = Gamma (B and Gamma are unchanged by the "
+        "rescaling of h), h0 = a5*h(0); the nine physical parameters have three gauges, fixed "
+        "by alpha1, c_ob, d_p in force_physical()"
     ),
 )
 
@@ -115,18 +119,23 @@ def force_physical(
     e2 = c_ob / a4
     k_ob = a5 * e2
     pp = (p["a1"] * e2 - alpha1) / k_ob
-    return dict(
+    out = dict(
         alpha1=alpha1, alpha2=e2 - pp * c_ob, d_p=d_p, p=pp, c_ob=c_ob, k_ob=k_ob,
-        A=p["Ahat"] / a5, B=p["B"], Gamma=p["Gammahat"] * a5, a4=a4, a5=a5,
+        A=p["Ahat"] / a5, B=p["B"], Gamma=p["Gammahat"], a4=a4, a5=a5,
     )  # fmt: skip
+    if "h0" in p:
+        h0 = p["h0"]
+        out["h0"] = (h0[0] if isinstance(h0, (list, tuple)) else h0) / a5
+    return out
 
 
 def force_combinations(c) -> dict[str, float]:
     """The ``force`` model's parameters from the force coefficients ``c``
-    (:class:`~piezojax.params.ForceCoefficients`): what a fit should recover."""
+    (:class:`~piezojax.params.ForceCoefficients`): what a fit should recover. ``Gammahat`` is
+    Gamma itself (module docstring); ``h0`` of the model is $a_5 h(0)$."""
     return dict(
         a1=float(c.a1), a2=float(c.a2), a3=float(c.a3), Ahat=float(c.a5 * c.A), B=float(c.B),
-        Gammahat=float(c.Gamma / c.a5),
+        Gammahat=float(c.Gamma),
     )  # fmt: skip
 
 
@@ -140,13 +149,13 @@ def _displacement_field(p, x, w):
 
 def displacement_physical(p: Mapping[str, float], u0: float = 0.0) -> dict[str, float]:
     r"""The classical parameters of a ``displacement`` fit: $A = a/B$, $d_p = k + A$,
-    $\Gamma = g/A$, $h(0) = A u_0 - q_0$ with $u_0$ the record's first input sample. At $B = 0$
+    $\Gamma = g/|A|$, $h(0) = A u_0 - q_0$ with $u_0$ the record's first input sample. At $B = 0$
     (the quadratic-hysteresis limit) $A$ and $d_p$ are infinite."""
     B = float(p["B"])
     A = float(p["a"]) / B if B != 0 else math.copysign(math.inf, float(p["a"]))
     q0 = p["q0"][0] if isinstance(p["q0"], (list, tuple)) else p["q0"]
     return dict(alpha1=float(p["alpha1"]), alpha2=float(p["alpha2"]), d_p=float(p["k"]) + A,
-                A=A, B=B, Gamma=float(p["g"]) / A if math.isfinite(A) else 0.0,
+                A=A, B=B, Gamma=float(p["g"]) / abs(A) if math.isfinite(A) else 0.0,
                 h0=A * u0 - float(q0) if u0 else -float(q0))  # fmt: skip
 
 
@@ -155,7 +164,7 @@ def displacement_from_physical(
 ) -> dict[str, float]:
     """The ``displacement`` model's parameters from classical ones (inverse of
     ``displacement_physical``; the record is assumed to start at u = 0)."""
-    return dict(alpha1=alpha1, alpha2=alpha2, k=d_p - A, a=A * B, g=A * Gamma, B=B,
+    return dict(alpha1=alpha1, alpha2=alpha2, k=d_p - A, a=A * B, g=abs(A) * Gamma, B=B,
                 offset=offset, rho0=rho0, q0=-h0)  # fmt: skip
 
 
@@ -194,7 +203,7 @@ DISPLACEMENT = Model(
     defaults=DISPLACEMENT_SPECS,
     gauge=(
         "alpha1 = 1 (scale of the actuator equation) and unit coefficient of h (h in um), in "
-        "the loop form q = A u - h: k = d_p - A, a = A B, g = A Gamma, B (regular at the "
+        "the loop form q = A u - h: k = d_p - A, a = A B, g = |A| Gamma, B (regular at the "
         "quadratic-hysteresis limit B -> 0 where A, d_p -> inf); physical_params has d_p, A, "
         "B, Gamma. q0 = -h(0) at u(0) = 0: 0 after a zero-voltage lead-in, or fitted"
     ),

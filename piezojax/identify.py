@@ -32,6 +32,12 @@ errors $\sqrt{\operatorname{diag}(\hat\sigma^2 (J^\top J)^{-1})}$, $\hat\sigma^2
 p)$ (valid for white output noise; band-limited noise makes them optimistic), the correlation
 matrix, and the singular values of the relatively scaled Jacobian $J\,\operatorname{diag}(|x|)$;
 near-collinear parameters and near-null directions (a gauge left free) are warned about.
+
+A fit has converged (``FitResult.converged``) only where LM stopped by one of its criteria and
+the loss, the rmse, the Jacobian and the error bars at the optimum are finite; otherwise
+``message`` says what failed, where (the start, the parameters, the first sample whose simulated
+output is not finite) and what to try. A record whose output's sum of squares overflows float64
+is refused before fitting (:class:`FitError`).
 """
 
 from __future__ import annotations
@@ -323,8 +329,24 @@ class _Problem:
             m = (r.t - r.t[0]) >= opts.warmup
             masks.append(np.pad(m.astype(float), (0, pad)))
             dts.append(r.dt)
+        self.names = [r.name for r in records]
+        self.times = [r.t for r in records]
         self.mask = np.stack(masks)
         self.n = int(self.mask.sum())
+        for r in records:
+            # The loss, the rmse and the error bars are sums of squared outputs: where those
+            # overflow float64 nothing can be fitted, so the record is refused here rather than
+            # fitted to a loss of inf (or of 0, with a scale of inf).
+            bad = np.nonzero(~np.isfinite(r.y))[0]
+            if bad.size:
+                raise FitError(f"record '{r.name}': output sample {int(bad[0])} is "
+                               f"{r.y[bad[0]]}, not a finite number")  # fmt: skip
+            peak = float(np.max(np.abs(r.y))) if r.y.size else 0.0
+            if not math.isfinite(peak * peak * r.y.size):
+                raise FitError(f"record '{r.name}': the output reaches {peak:.3g} "
+                               f"{model.output_unit}, so its sum of squares (the loss, rmse and "
+                               "error bars) overflows float64; give the output column in a "
+                               "larger unit (data.output_unit) or rescale it")  # fmt: skip
         yv = np.concatenate([r.y[(r.t - r.t[0]) >= opts.warmup] for r in records])
         self.y_scale = float(np.std(yv)) or 1.0
         self.free = [n for n in model.param_names if not specs[n].fixed]
@@ -592,7 +614,9 @@ def fit(
     status = jnp.zeros((K,), dtype=int)
     its = jnp.zeros((K,), dtype=int)  # LM iterations of each start until it stopped
     iterations = 0
-    for _ in range(opts.max_iterations):
+    # no start with a finite loss: LM could only raise its damping (nothing to iterate on)
+    lm_iterations = opts.max_iterations if bool(jnp.any(jnp.isfinite(costs))) else 0
+    for _ in range(lm_iterations):
         Z, costs, lam, status, its = lm(Z, costs, lam, status, its)
         iterations += 1
         bar.update(1)
@@ -602,25 +626,51 @@ def fit(
     bar.close()
 
     # -- the best start and its statistics ----------------------------------------------------
+    # A fit has converged only where the optimiser stopped by one of its criteria AND the loss,
+    # the rmse, the Jacobian and the error bars at the optimum are all finite numbers: a loss of
+    # inf or nan stops LM's damping at its limit (status 4) without any step taken, which is not
+    # convergence. Infinite error bars of a rank-deficient Jacobian (a gauge or a parameter the
+    # data do not determine, warned about below) are a verdict on the minimum, not a failure to
+    # reach it, and do not count against convergence.
     costs_np = np.asarray(costs)
-    best = int(np.nanargmin(np.where(np.isfinite(costs_np), costs_np, np.inf)))
+    finite = np.isfinite(costs_np)
+    best = int(np.argmin(np.where(finite, costs_np, np.inf)))
     code = int(status[best])
     iterations = int(its[best])
     z_best = Z[best]
     x_best = np.asarray(prob.physical(z_best))
-    stats = _statistics(prob, x_best, opts)
+    failure = None
+    if not finite.any():
+        failure = _nonfinite_loss(prob, z_starts)
+        stats = _no_statistics(prob, x_best.size, failure)
+    else:
+        stats = _statistics(prob, x_best, opts)
+        failure = stats.get("failure")
     msgs = list(stats.pop("warnings"))
-    if code == 0:
+    e = np.asarray(prob.error(jnp.asarray(x_best)))
+    with np.errstate(over="ignore", invalid="ignore"):
+        rmse = float(np.sqrt(np.sum(e * e) / prob.n))
+    if failure is None and not math.isfinite(rmse):
+        where = _first_nonfinite(prob, x_best)
+        why = ("the squared residuals overflow float64" if where is None
+               else f"the simulated output is not finite from {where}")  # fmt: skip
+        failure = f"the rmse at the optimum is {rmse} ({why}); {_ADVICE}"
+    if failure is not None:
+        msg = f"the fit did not converge: {failure}"
+        message = msg
+    elif code == 0:
         msg = (f"the fit did not converge in {iterations} Levenberg-Marquardt iterations "
                f"(cost {costs_np[best]:.4g}); raise optimizer.max_iterations or improve the "
                "initial guess")  # fmt: skip
+        message = msg
+    else:
+        msg, message = None, _status_message(code)
+    if msg is not None:
         warnings.warn(msg, stacklevel=2)
         msgs.insert(0, msg)
     for m in stats["collinear"]:
         warnings.warn(m, stacklevel=2)
     msgs += stats.pop("collinear")
-    e = np.asarray(prob.error(jnp.asarray(x_best)))
-    rmse = float(np.sqrt(np.sum(e * e) / prob.n))
     params = _params_dict(prob, x_best)
     return FitResult(
         model=model.name,
@@ -637,8 +687,8 @@ def fit(
         cost=float(costs_np[best]),
         iterations=iterations,
         warm_start_steps=steps_done,
-        converged=code > 0,
-        message=_status_message(code),
+        converged=code > 0 and failure is None,
+        message=message,
         wall_time_s=time.perf_counter() - t_start,
         n_samples=prob.n,
         start_costs=costs_np,
@@ -667,33 +717,115 @@ def _params_dict(prob: _Problem, x: np.ndarray) -> dict[str, Any]:
     return out
 
 
-def _statistics(prob: _Problem, x: np.ndarray, opts: FitOptions) -> dict[str, Any]:
-    """Standard errors, correlation and relative singular values at the optimum ``x``."""
+#: What to try when a fit's numbers are not finite (the model overflows on the data).
+_ADVICE = ("check the units of the input and output columns (data.input_unit, data.output_unit), "
+           "start from an initial guess of the right order of magnitude ([params.NAME] value), "
+           "or integrate more finely (model.substeps) if the model is stiff there")  # fmt: skip
+
+
+def _free_labels(prob: _Problem) -> list[str]:
     names = []
     for n, s in zip(prob.free, prob.sizes, strict=True):
         names += [n] if s == 1 else [f"{n}[{r}]" for r in range(s)]
+    return names
+
+
+def _first_nonfinite(prob: _Problem, x: np.ndarray) -> str | None:
+    """Where the simulated output first stops being finite, as ``t = ... s of record '...'``
+    (``None`` where it is finite throughout)."""
+    y = np.asarray(prob.simulate(jnp.asarray(x)))
+    for r, (name, t) in enumerate(zip(prob.names, prob.times, strict=True)):
+        bad = np.nonzero(~np.isfinite(y[r, : t.size]))[0]
+        if bad.size:
+            return f"t = {t[bad[0]]:.6g} s of record '{name}'"
+    return None
+
+
+def _where_nonfinite(prob: _Problem, x: np.ndarray) -> str:
+    where = _first_nonfinite(prob, x)
+    if where is None:
+        return ("the simulated output is finite: the model is not differentiable there, e.g. a "
+                "square root or |.|^n at 0 or a parameter at a singular value")  # fmt: skip
+    return f"the simulated output is not finite from {where}"
+
+
+def _nonfinite_loss(prob: _Problem, z_starts: np.ndarray) -> str:
+    """Why the loss is not finite at any start: where start 0 (the initial guess) overflows."""
+    x0 = np.asarray(prob.physical(jnp.asarray(z_starts[0])))
+    guess = ", ".join(f"{n} = {v:.3g}" for n, v in zip(_free_labels(prob), x0, strict=True))
+    return (f"the loss is not finite at any of the {len(z_starts)} start(s) (start 0, the "
+            f"initial guess {guess}: {_where_nonfinite(prob, x0)}); {_ADVICE}")  # fmt: skip
+
+
+def _no_statistics(prob: _Problem, p: int, failure: str) -> dict[str, Any]:
+    """The statistics of a fit whose error bars cannot be computed: NaN for every free
+    parameter (``None`` for fixed ones, as always), and the reason in ``failure``."""
+    names = _free_labels(prob)
+    std: dict[str, Any] = dict.fromkeys(names, math.nan)
+    for n in prob.model.param_names:
+        if prob.specs[n].fixed:
+            std[n] = None
+    return dict(names=names, std_errors=std, correlation=np.full((p, p), np.nan),
+                singular_values=np.full(p, np.nan), condition_number=math.inf, near_null="",
+                collinear=[], warnings=[], failure=failure)  # fmt: skip
+
+
+def _statistics(prob: _Problem, x: np.ndarray, opts: FitOptions) -> dict[str, Any]:
+    """Standard errors, correlation and relative singular values at the optimum ``x``; where
+    one of them cannot be computed in finite numbers, ``_no_statistics`` with the reason
+    (``failure``: the parameters whose Jacobian columns are not finite, an overflow, an SVD
+    that failed)."""
+    names = _free_labels(prob)
     J = np.asarray(jax.jacfwd(prob.error)(jnp.asarray(x)))  # (n_all, p), output units
     e = np.asarray(prob.error(jnp.asarray(x)))
     p = x.size
-    sigma2 = float(e @ e) / max(prob.n - p, 1)
+    bad = [names[i] for i in range(p) if not np.all(np.isfinite(J[:, i]))]
+    if bad:
+        return _no_statistics(prob, p, f"the Jacobian at the optimum is not finite with respect "
+                              f"to {', '.join(bad)} ({_where_nonfinite(prob, x)}); "
+                              f"{_ADVICE}")  # fmt: skip
     scale = np.where(np.abs(x) > 0, np.abs(x), 1.0)
-    Js = J * scale[None, :]
-    U, S, Vt = np.linalg.svd(Js, full_matrices=False)
+    with np.errstate(over="ignore", invalid="ignore"):
+        sigma2 = float(e @ e) / max(prob.n - p, 1)
+        Js = J * scale[None, :]
+    if not math.isfinite(sigma2):
+        return _no_statistics(prob, p, "the residual's sum of squares overflows float64 at the "
+                              f"optimum (residuals up to {np.max(np.abs(e)):.3g} "
+                              f"{prob.model.output_unit}); {_ADVICE}")  # fmt: skip
+    bad = [names[i] for i in range(p) if not np.all(np.isfinite(Js[:, i]))]
+    if bad:
+        sizes = ", ".join(f"{names[i]} = {x[i]:.3g}" for i in range(p) if names[i] in bad)
+        return _no_statistics(prob, p, f"the Jacobian scaled by the parameters overflows float64 "
+                              f"for {sizes}; {_ADVICE}")  # fmt: skip
+    try:
+        U, S, Vt = np.linalg.svd(Js, full_matrices=False)
+    except np.linalg.LinAlgError as err:
+        return _no_statistics(prob, p, f"the singular value decomposition of the Jacobian at the "
+                              f"optimum failed ({err}; its entries span "
+                              f"{np.min(np.abs(Js[Js != 0]), initial=np.inf):.3g} to "
+                              f"{np.max(np.abs(Js)):.3g}); {_ADVICE}")  # fmt: skip
     warns: list[str] = []
     if not np.all(np.isfinite(S)):
-        warns.append("the Jacobian at the optimum is not finite: no error bars")
-        nan = np.full(p, np.nan)
-        return dict(names=names, std_errors=dict.fromkeys(names), correlation=np.full((p, p),
-                    np.nan), singular_values=nan, condition_number=math.inf,
-                    near_null="", collinear=[], warnings=warns)  # fmt: skip
+        return _no_statistics(prob, p, f"the singular values of the Jacobian at the optimum are "
+                              f"not finite; {_ADVICE}")  # fmt: skip
+    if not S[0] > 0:
+        return _no_statistics(prob, p, "the Jacobian at the optimum is zero: the output does not "
+                              "depend on any free parameter there; start elsewhere or fix the "
+                              "parameters that have no effect")  # fmt: skip
     tiny = S <= S[0] * 1e-13
-    inv = np.where(tiny, 0.0, 1.0 / np.where(tiny, 1.0, S) ** 2)
-    cov_s = (Vt.T * inv) @ Vt * sigma2
-    cov = cov_s * scale[:, None] * scale[None, :]
-    se = np.sqrt(np.maximum(np.diag(cov), 0.0))
-    se = np.where(np.isin(np.arange(p), np.nonzero(tiny)[0]), np.inf, se)
-    d = np.sqrt(np.maximum(np.diag(cov_s), 1e-300))
-    corr = cov_s / d[:, None] / d[None, :]
+    with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+        inv = np.where(tiny, 0.0, 1.0 / np.where(tiny, 1.0, S) ** 2)
+        cov_s = (Vt.T * inv) @ Vt * sigma2
+        cov = cov_s * scale[:, None] * scale[None, :]
+        se = np.sqrt(np.maximum(np.diag(cov), 0.0))
+        se = np.where(np.isin(np.arange(p), np.nonzero(tiny)[0]), np.inf, se)
+        d = np.sqrt(np.maximum(np.diag(cov_s), 1e-300))
+        corr = cov_s / d[:, None] / d[None, :]
+    bad = [names[i] for i in range(p) if np.isnan(se[i]) or not np.all(np.isfinite(corr[i]))]
+    if bad:
+        return _no_statistics(prob, p, f"the error bars of {', '.join(bad)} are not finite (the "
+                              f"covariance overflows: singular values {S[-1]:.3g} to "
+                              f"{S[0]:.3g}); {_ADVICE}")  # fmt: skip
     cond = float(S[0] / S[-1]) if S[-1] > 0 else math.inf
     if tiny.any():
         se = np.full(p, np.inf)

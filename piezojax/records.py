@@ -1,11 +1,13 @@
 r"""Measured records from CSV files, validated for identification (SPEC §7).
 
 A record is a time column, an input column and (for fitting) an output column, named in the
-file's header line. Rejected, with the file line and column named: a missing column, a value that
-is not a finite number, a time base that does not increase, a step that departs from the median
-step by more than ``MAX_JITTER`` (relative; measured files jitter, the piezo file by ±1.5e-4),
-fewer than ``MIN_SAMPLES`` samples, a unit not convertible to the model's, and a column whose
-name carries a unit suffix (``force_mN``) that contradicts the unit the configuration declares.
+file's header line (UTF-8, with or without a byte-order mark, any line ends). Rejected, with the
+file named: a file that is not UTF-8 CSV text, and two columns of the same name; with the file
+line and column named: a missing column, a value that is not a finite number, a time base that
+does not increase, a step that departs from the median step by more than ``MAX_JITTER``
+(relative; measured files jitter, the piezo file by ±1.5e-4), fewer than ``MIN_SAMPLES``
+samples, a unit not convertible to the model's, and a column whose name carries a unit suffix
+(``force_mN``) that contradicts the unit the configuration declares.
 Values are converted to the model's units; the record is then treated as uniformly sampled with
 the median step.
 """
@@ -56,6 +58,39 @@ def _check_suffix(column: str, unit: str, key: str) -> None:
                        f"declares {key} = {unit!r}")  # fmt: skip
 
 
+def _read_csv(path: pathlib.Path, header_only: bool = False) -> tuple[list[str], list[list[str]]]:
+    """The header (names stripped) and the rows of a CSV file.
+
+    UTF-8, with or without the byte-order mark a spreadsheet writes (``utf-8-sig``), and any
+    line ends (LF, CRLF, CR). Raises :class:`FitError` naming the file when it is empty, is not
+    UTF-8 text (a binary or Latin-1 file) or not CSV, and when two columns share a name (which
+    one would be read is ambiguous; empty names, as trailing commas make, are not compared).
+    """
+    try:
+        with path.open(newline="", encoding="utf-8-sig") as fh:
+            reader = csv.reader(fh)
+            try:
+                header = [h.strip() for h in next(reader)]
+            except StopIteration:
+                raise FitError(f"{path}: empty file (a header line and data rows are "
+                               "needed)") from None  # fmt: skip
+            rows = [] if header_only else list(reader)
+    except UnicodeDecodeError as err:
+        raise FitError(f"{path}: not a UTF-8 text file (byte 0x{err.object[err.start]:02x} at "
+                       f"offset {err.start} cannot be decoded); give a CSV file saved as "
+                       "UTF-8 text") from None  # fmt: skip
+    except csv.Error as err:
+        raise FitError(f"{path}: not a readable CSV file ({err}); give a CSV file saved as "
+                       "UTF-8 text") from None  # fmt: skip
+    seen: dict[str, int] = {}
+    for j, name in enumerate(header):
+        if name and name in seen:
+            raise FitError(f"{path}: column name '{name}' appears twice in the header (columns "
+                           f"{seen[name] + 1} and {j + 1}); give every column its own name")  # fmt: skip
+        seen[name] = j
+    return header, rows
+
+
 def read_columns(path: str | os.PathLike, columns: dict[str, str | None]) -> dict[str, np.ndarray]:
     """Read the named columns of a CSV file with a header line.
 
@@ -64,13 +99,7 @@ def read_columns(path: str | os.PathLike, columns: dict[str, str | None]) -> dic
     Raises :class:`FitError` naming the file line of the first value that is not a finite number.
     """
     path = pathlib.Path(path)
-    with path.open(newline="") as fh:
-        reader = csv.reader(fh)
-        try:
-            header = [h.strip() for h in next(reader)]
-        except StopIteration:
-            raise FitError(f"{path}: empty file (a header line and data rows are needed)") from None
-        rows = list(reader)
+    header, rows = _read_csv(path)
     index = {}
     for role, name in columns.items():
         if name is None:
@@ -144,8 +173,7 @@ def load_record(
     if output_required:
         cols = read_columns(path, names)
     else:
-        with path.open(newline="") as fh:
-            header = [h.strip() for h in next(csv.reader(fh), [])]
+        header, _ = _read_csv(path, header_only=True)
         cols = read_columns(path, dict(names, output=output if output in header else None))
     t = cols["time"] * factors["time"]
     check_time_base(t, str(path))

@@ -89,29 +89,36 @@ def test_bad_spec(kw, needle):
 
 
 def test_force_model_agrees_with_solve_ivp():
-    """RK4 against an adaptive solver on the same piecewise-linear input. Where h changes sign
-    inside a step the |h| kink lowers RK4's order, so the check is: error below 2e-6 of the
-    output's range at 1 ms, and at least 3x smaller with two substeps (0.5 ms)."""
+    """RK4 against an adaptive solver on the same piecewise-linear input, the reference
+    integrated interval by interval (its steps end at the input's slope changes, and its
+    tolerance, rtol = atol = 1e-12, is far below RK4's error). Where h changes sign inside a step the |h| kink lowers
+    RK4's local order to 2, so the global error is only O(dt^2) there and does not shrink
+    regularly from one step to half of it; the check is: error below 2e-6 of the output's range
+    at 1 ms, and at least 3x smaller with four substeps (0.25 ms; 16x for an O(dt^2) error)."""
     dt = 1e-3
     t = np.arange(0, 1.0, dt)
     u = multisine(t)
     p = force_truth(1)
     c = (p["a1"], p["a2"], p["a3"], p["Ahat"], p["B"], p["Gammahat"])
 
-    def rhs(s, x):
+    def rhs(s, x, k):
         a1, a2, a3, A, B, G = c
-        k = min(int(s / dt), t.size - 2)
         du = (u[k + 1] - u[k]) / dt
         uu = u[k] + du * (s - t[k])
         hr = A * du - B * abs(du) * x[1] - G * du * abs(x[1])
         return [-a1 * x[0] + a2 * du + a3 * uu - (a2 / a3) * hr - x[1], hr]
 
-    sol = solve_ivp(rhs, (0, t[-1]), [p["f0"], p["h0"]], t_eval=t, rtol=1e-11, atol=1e-11,
-                    max_step=dt, method="DOP853")  # fmt: skip
-    scale = np.abs(sol.y[0]).max()
-    err1 = np.abs(predict(FORCE, p, Record(t, u)) - sol.y[0]).max() / scale
-    err2 = np.abs(predict(FORCE, p, Record(t, u), substeps=2) - sol.y[0]).max() / scale
-    assert err1 < 2e-6 and err2 < err1 / 3, (err1, err2)
+    x, ref = [p["f0"], p["h0"]], [p["f0"]]
+    for k in range(t.size - 1):
+        sol = solve_ivp(rhs, (t[k], t[k + 1]), x, args=(k,), rtol=1e-12, atol=1e-12,
+                        method="DOP853")  # fmt: skip
+        x = sol.y[:, -1]
+        ref.append(x[0])
+    ref = np.asarray(ref)
+    scale = np.abs(ref).max()
+    err1 = np.abs(predict(FORCE, p, Record(t, u)) - ref).max() / scale
+    err4 = np.abs(predict(FORCE, p, Record(t, u), substeps=4) - ref).max() / scale
+    assert err1 < 2e-6 and err4 < err1 / 3, (err1, err4)
 
 
 def test_fourier_sampling_is_exact_for_a_periodic_sine():
