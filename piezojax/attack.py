@@ -35,6 +35,7 @@ import optax
 from jax import Array
 from jax.typing import ArrayLike
 
+from . import limits
 from ._pytree import pytree_dataclass, replace
 from .closed_loop import LoopParams, Scenario, SimSettings
 from .signals import SignalSum
@@ -121,18 +122,43 @@ class AttackSpec:
     checkpoint: bool = False
 
     def __post_init__(self):
-        for n in ("starts", "iterations", "bisection_steps", "max_doublings", "random_chunk"):
+        for n, low in (("starts", 1), ("iterations", 1), ("bisection_steps", 0),
+                       ("max_doublings", 0), ("random_chunk", 1), ("seed", 0)):  # fmt: skip
             v = getattr(self, n)
-            if (
-                isinstance(v, bool)
-                or not isinstance(v, int)
-                or v < (0 if "steps" in n or "doub" in n else 1)
-            ):
-                raise ValueError(f"attack.{n} must be a positive integer, got {v!r}")
+            if isinstance(v, bool) or not isinstance(v, int) or v < low:
+                raise ValueError(f"attack.{n} must be an integer >= {low}, got {v!r}")
         for n in ("learning_rate", "spacing", "rate_per_bound", "beta", "bound"):
             v = getattr(self, n)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ValueError(f"attack.{n} must be a number > 0, got {v!r}")
+
+
+def check_attack(spec: AttackSpec, settings: SimSettings, itemsize: int = 8) -> None:
+    """Raise ``ValueError`` (``limits.TooLarge`` for sizes) naming the key where the search
+    cannot run: knots ``spacing`` longer than ``t_end`` (the second knot past the horizon: the
+    search would shape one partial straight segment), or ``starts`` whose memory cannot fit. Each start keeps its raw knots, Adam's two
+    moments, the gradient and the projected knots (8 vectors of knots), and its reverse-mode
+    gradient through the loop (``sweep.gradient_bytes``); the history keeps 2 numbers per
+    iteration (64 bytes each as Python objects)."""
+    from .sweep import gradient_bytes
+
+    if spec.spacing > settings.t_end:
+        raise ValueError(
+            f"'attack.spacing' = {spec.spacing:g} s is longer than simulation.t_end = "
+            f"{settings.t_end:g} s: its second knot would lie past the horizon; use a spacing "
+            f"of at most t_end (e.g. {settings.t_end / 20:g} s, 20 segments)"
+        )
+    nk = n_knots(settings.t_end, spec.spacing)
+    per_start = 8 * nk * itemsize + gradient_bytes(settings, itemsize, spec.checkpoint)
+    history = 2 * 64 * spec.iterations
+    chunk = spec.random_chunk * (nk * itemsize * 4)
+    what = (f"'attack.starts' = {spec.starts} ({nk} knots each, t_end = {settings.t_end:g} s, "
+            "vmapped together)")  # fmt: skip
+    remedy = ("use fewer starts, a shorter t_end, or attack.checkpoint = true (each start's "
+              "gradient then keeps one block of steps)")  # fmt: skip
+    if history > spec.starts * per_start:
+        what, remedy = f"'attack.iterations' = {spec.iterations}", "use fewer iterations"
+    limits.check_memory(spec.starts * per_start + history + chunk, what, remedy)
 
 
 def _scenario_with(scenario: Scenario, knots: Array, spacing: float, on_top: bool) -> Scenario:
@@ -202,6 +228,7 @@ def gradient_attack(params: LoopParams, scenario: Scenario, settings: SimSetting
     start's smooth maximum per iteration), ``wall_time_s``.
     """
     dtype = jnp.result_type(params.plant.A)
+    check_attack(spec, settings, jnp.dtype(dtype).itemsize)
     n = n_knots(settings.t_end, spec.spacing)
     key = jax.random.PRNGKey(spec.seed) if key is None else key
     raw = jax.vmap(lambda k: random_raw(k, n, spec.spacing, dtype))(
@@ -235,6 +262,7 @@ def random_search(params: LoopParams, scenario: Scenario, settings: SimSettings,
     """The best of ``n`` random disturbances at bound $D$ (the attack's start distribution,
     projected onto the bound); same keys as ``attack`` returns, ``simulations = n``."""
     dtype = jnp.result_type(params.plant.A)
+    check_attack(dataclasses.replace(spec, starts=1), settings, jnp.dtype(dtype).itemsize)
     nk = n_knots(settings.t_end, spec.spacing)
     key = jax.random.PRNGKey(spec.seed + 1_000_003) if key is None else key
     _, _, fwd = _compiled(settings, spec)

@@ -53,15 +53,31 @@ PROCESS_ID = arg("--process-id", type=int, default=None, metavar="I",
 
 
 def _initialize_distributed(args: argparse.Namespace) -> None:
-    """``jax.distributed.initialize`` from the command line (before any JAX computation)."""
+    """``jax.distributed.initialize`` from the command line. It must come before anything
+    starts JAX's backend (creating an array does, so parsing the configuration does), hence
+    it is the subcommand's first call. On CPU the processes exchange results through JAX's
+    CPU collectives, gloo unless another implementation is configured (without one, a CPU
+    computation across processes cannot run)."""
     if not args.distributed:
         if any(x is not None for x in (args.coordinator, args.num_processes, args.process_id)):
             raise ConfigError("--coordinator/--num-processes/--process-id need --distributed")
         return
+    n, i = args.num_processes, args.process_id
+    if n is not None and n < 1:
+        raise ConfigError(f"--num-processes must be >= 1, got {n}")
+    if i is not None and not (i >= 0 and (n is None or i < n)):
+        raise ConfigError(f"--process-id must be in 0..{'N-1' if n is None else n - 1}, got {i}")
+    if jax.config.jax_cpu_collectives_implementation is None:
+        jax.config.update("jax_cpu_collectives_implementation", "gloo")
     kw = {k: v for k, v in (("coordinator_address", args.coordinator),
-                            ("num_processes", args.num_processes),
-                            ("process_id", args.process_id)) if v is not None}  # fmt: skip
-    jax.distributed.initialize(**kw)
+                            ("num_processes", n), ("process_id", i)) if v is not None}  # fmt: skip
+    try:
+        jax.distributed.initialize(**kw)
+    except (RuntimeError, ValueError) as err:  # no coordinator, a timeout, missing arguments
+        raise ConfigError(
+            f"jax.distributed.initialize failed ({' '.join(str(err).split())[:300]}); check "
+            "--coordinator HOST:PORT (process 0's host), --num-processes and --process-id"
+        ) from None
 
 
 def _read_raw(path: pathlib.Path) -> tuple[dict, bytes]:
@@ -102,11 +118,11 @@ def run_sweep_command(args: argparse.Namespace) -> int:
         with_max_delay,
     )
 
+    _initialize_distributed(args)  # first: parsing the config starts JAX's backend
     raw, source = _read_raw(args.config)
     config, spec = parse_sweep_config(raw)
     if args.limit is not None and args.limit < 1:
         raise ConfigError(f"--limit must be >= 1, got {args.limit}")
-    _initialize_distributed(args)
     writer = jax.process_index() == 0
     staged = output_dir(args, args.config) if writer else None
     s = config.settings
@@ -186,6 +202,12 @@ def parse_attack_config(raw: dict):
         spec = AttackSpec(**at)
     except (TypeError, ValueError) as err:
         raise ConfigError(f"[attack]: {err}") from None
+    from .attack import check_attack
+
+    try:  # knots within the horizon, starts that fit in memory
+        check_attack(spec, config.settings, np.dtype(config.dtype).itemsize)
+    except ValueError as err:
+        raise ConfigError(str(err)) from None
     return config, spec, rs
 
 

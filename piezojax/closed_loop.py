@@ -41,7 +41,7 @@ from jax import Array
 from jax.extend.core import Primitive
 from jax.interpreters import ad, batching, mlir
 
-from . import nonsmooth, sensitivity, xla_flags
+from . import limits, nonsmooth, sensitivity, xla_flags
 from ._pytree import pytree_dataclass
 from .controllers import ControllerGains, control_law
 from .integrate import rk_step, tableau
@@ -809,6 +809,32 @@ class SimulationDiverged(RuntimeError):
     """The closed loop's state became non-finite; the message says when and what."""
 
 
+def simulation_bytes(settings: SimSettings, itemsize: int = 8, batch: int = 1) -> int:
+    """An upper bound of the memory [bytes] that ``simulate`` allocates for ``batch`` runs:
+    per sample, the saved signals three times (the scan's output, its concatenation with the
+    last sample, and the table a caller stacks to write them, as ``io.write_csv`` does), the
+    hoisted stage inputs (4 signals x substeps x stages) and the noise, in ``itemsize`` bytes
+    each, plus the int32 step index. The CPU backend's own buffers are not counted."""
+    n_saved = len(SIGNAL_NAMES if settings.save is None else settings.save)
+    hoisted = 4 * settings.substeps * tableau(settings.method).stages if settings.hoist else 0
+    per_sample = itemsize * (3 * n_saved + hoisted + 1) + 4
+    return int(batch) * (settings.n_steps + 1) * per_sample
+
+
+def check_simulation_size(settings: SimSettings, itemsize: int = 8, batch: int = 1) -> None:
+    """Raise ``limits.TooLarge`` (a ``ValueError``), naming ``simulation.t_end``, if the
+    trajectory of ``simulate`` would not fit in memory (``simulation_bytes`` against
+    ``limits.available_memory``) or its steps would overflow the int32 step counter."""
+    N = settings.n_steps
+    what = (f"'simulation.t_end' = {settings.t_end:g} s ({N:.3g} steps of {settings.period:g} s, "
+            f"{len(SIGNAL_NAMES if settings.save is None else settings.save)} saved signals"
+            + (f", batch {batch}" if batch != 1 else "") + ")")  # fmt: skip
+    remedy = ("use a shorter t_end or a larger dt, or compute the metrics only, whose memory "
+              "does not grow with t_end: a one-draw sweep ([sweep] draws = 1, piezojax sweep)")  # fmt: skip
+    limits.check_memory(simulation_bytes(settings, itemsize, batch), what, remedy)
+    limits.check_int32(N + 1, what, "use a shorter t_end or a larger dt")
+
+
 def simulate(
     params: LoopParams,
     scenario: Scenario,
@@ -825,6 +851,8 @@ def simulate(
     a transformation (or with ``check=False``) read ``traj.nonfinite_step`` (-1 = finite).
     ``delay``: the sensor delay in sample periods (``step``), an integer
     0 ≤ delay ≤ ``settings.max_delay`` (``None`` = 0); may be traced (``vmap`` over delays).
+    A trajectory that would not fit in memory is refused before it is allocated
+    (``check_simulation_size``: ``limits.TooLarge``, a ``ValueError`` naming ``t_end``).
     """
     if delay is not None and not isinstance(delay, jax.core.Tracer):
         d = np.asarray(delay)
@@ -839,6 +867,9 @@ def simulate(
             )
     if delay is not None:
         delay = jnp.asarray(delay, jnp.int32)
+    # refuse, before anything is allocated, a trajectory that cannot fit (a vmap around this
+    # call is not seen: the check is for one run, which a batch needs at least)
+    check_simulation_size(settings, jnp.dtype(jnp.result_type(params.plant.p)).itemsize)
     traj = _simulate(params, scenario, settings, noise, delay)
     if check and not isinstance(traj.nonfinite_step, jax.core.Tracer):
         check_finite(traj, params, settings)

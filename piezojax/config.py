@@ -74,7 +74,10 @@ def _check_keys(section: str, table: dict, allowed) -> None:
             )
 
 
-def _number(section: str, key: str, x, *, positive=False, nonnegative=False) -> float:
+def number(section: str, key: str, x, *, positive=False, nonnegative=False) -> float:
+    """``x`` as a float, or ``ConfigError``: "'section.key' must be a finite number" (NaN and
+    infinities included), "must be > 0" (``positive``), "must be >= 0" (``nonnegative``). The
+    one wording of every number check of the configuration layer."""
     if isinstance(x, bool) or not isinstance(x, (int, float)) or not math.isfinite(x):
         raise ConfigError(f"'{section}.{key}' must be a finite number, got {x!r}")
     if positive and x <= 0:
@@ -82,6 +85,17 @@ def _number(section: str, key: str, x, *, positive=False, nonnegative=False) -> 
     if nonnegative and x < 0:
         raise ConfigError(f"'{section}.{key}' must be >= 0, got {x!r}")
     return float(x)
+
+
+def integer(section: str, key: str, x, low: int = 0) -> int:
+    """``x`` if it is an integer >= ``low``, else ``ConfigError`` "'section.key' must be an
+    integer >= low" (the one wording of every integer check, whatever the bound)."""
+    if isinstance(x, bool) or not isinstance(x, int) or x < low:
+        raise ConfigError(f"'{section}.{key}' must be an integer >= {low}, got {x!r}")
+    return x
+
+
+_number = number
 
 
 def _plant(section: str, table: dict, dtype, default: PlantParams | None) -> PlantParams:
@@ -215,7 +229,10 @@ def parse_config(raw: dict) -> Config:
         raise ConfigError(
             f"'controller.feedback' must be one of {', '.join(FEEDBACKS)}, got {feedback!r}"
         )
-    gains = {k: _number("controller", k, v) for k, v in ctl.items()}
+    # the domain of every gain (check_controller's), worded as every other number check: l, L1,
+    # L2 > 0 (a barrier and saturation levels), the others >= 0
+    gains = {k: _number("controller", k, v, positive=k in ("l", "L1", "L2"), nonnegative=True)
+             for k, v in ctl.items()}  # fmt: skip
     controller = ControllerGains.create(kind, feedback, dtype=dtype, **gains)
     try:
         check_controller(controller)

@@ -435,6 +435,15 @@ def _draw_keyed(key, indices, dist, params, scenario, t_end):
     )
 
 
+def draw_bytes(dist: ScenarioDistribution, params: LoopParams, scenario: Scenario,
+               t_end: float) -> int:  # fmt: skip
+    """The memory [bytes] of one drawn scenario (every leaf of its ``Draw``), from the shapes
+    alone (``jax.eval_shape``: nothing is drawn)."""
+    shapes = jax.eval_shape(lambda: draw(jax.random.PRNGKey(0), dist, params, scenario, t_end))
+    return int(sum(np.prod(x.shape, dtype=np.int64) * np.dtype(x.dtype).itemsize
+                   for x in jax.tree.leaves(shapes)))  # fmt: skip
+
+
 def measurement_noise(noise_key: Array, std: ArrayLike, n: ArrayLike, dtype=None) -> Array:
     """The noise [mN] of sample ``n`` (held over step n): ``std * N(0, 1)`` from
     ``fold_in(noise_key, n)``, independent of how the horizon is split into blocks or chunks."""

@@ -29,6 +29,9 @@ The engine has three layers, each a pure function of pytrees:
     hosts and each process feeds its own shards (``make_array_from_callback``); results are
     gathered to every process. Since every scenario is computed from its own index and key,
     results do not depend on the chunk size or the number of devices (tested to 1e-12).
+    Memory is one chunk's working set plus the per-scenario result columns: the indices are
+    generated chunk by chunk, and a sweep whose columns cannot fit is refused before anything
+    is compiled (``check_sweep_size``; ``limits``).
 """
 
 from __future__ import annotations
@@ -45,6 +48,7 @@ from jax import Array
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
+from . import limits
 from ._pytree import replace
 from .closed_loop import (
     LoopParams,
@@ -130,6 +134,8 @@ def online_metrics(
     Jacobian it keeps is metrics x scalars); jit it with ``settings`` static."""
     s = settings.replace(save=_SAVE)
     N = s.n_steps
+    limits.check_int32(N + 1, f"'simulation.t_end' = {s.t_end:g} s ({N:.3g} steps of "
+                       f"{s.period:g} s)", "use a shorter t_end or a larger dt")  # fmt: skip
     B = block_length(N) if block is None else block
     if N % B:
         raise ValueError(f"block = {B} must divide n_steps = {N}")
@@ -329,10 +335,18 @@ class SweepSpec:
                 raise ValueError(
                     f"grid axis 'sensor.delay' takes integers >= 0 (sample periods), got {vals}"
                 )
-        if not (isinstance(self.draws, int) and self.draws >= 1):
-            raise ValueError(f"draws must be an integer >= 1, got {self.draws!r}")
-        if self.chunk is not None and not (isinstance(self.chunk, int) and self.chunk >= 1):
-            raise ValueError(f"chunk must be an integer >= 1, got {self.chunk!r}")
+        for name, low in (("draws", 1), ("seed", 0), ("chunk", 1), ("block", 1)):
+            v = getattr(self, name)
+            if v is None and name in ("chunk", "block"):
+                continue
+            if isinstance(v, bool) or not isinstance(v, int) or v < low:
+                raise ValueError(f"{name} must be an integer >= {low}, got {v!r}")
+        for name in ("memory_mb", "beta"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+                raise ValueError(f"{name} must be a finite number, got {v!r}")
+            if v <= 0:
+                raise ValueError(f"{name} must be > 0, got {v!r}")
 
     @property
     def shape(self) -> tuple[int, ...]:
@@ -463,6 +477,20 @@ def bytes_per_scenario(settings: SimSettings, spec: SweepSpec, itemsize: int) ->
     return int(4 * (B * per_step + 64) * itemsize)
 
 
+def gradient_bytes(settings: SimSettings, itemsize: int, checkpoint: bool = False,
+                   block: int | None = None) -> int:  # fmt: skip
+    """An upper bound of the memory [bytes] that one run's reverse-mode gradient through
+    ``online_metrics`` keeps: 160 numbers per integration step (the step inputs, hoisted stage
+    inputs and carries the reverse pass stores), for every step, or with ``checkpoint`` for
+    one block of steps plus a 64-number carry per block."""
+    N = settings.n_steps
+    per_step = 160 * settings.substeps * itemsize
+    if not checkpoint:
+        return (N + 1) * per_step
+    B = block_length(N) if block is None else block
+    return B * per_step + (N // B + 1) * 64 * itemsize
+
+
 def chunk_size(settings: SimSettings, spec: SweepSpec, itemsize: int, n_devices: int) -> int:
     """Scenarios per chunk: ``spec.chunk`` or what ``spec.memory_mb`` allows, capped at the
     sweep's size and rounded up to a multiple of the device count."""
@@ -473,6 +501,40 @@ def chunk_size(settings: SimSettings, spec: SweepSpec, itemsize: int, n_devices:
         c = max(1, min(c, 8192))
     c = min(c, spec.n_scenarios)
     return int(math.ceil(c / n_devices) * n_devices)
+
+
+def result_bytes_per_scenario(spec: SweepSpec) -> int:
+    """An upper bound of the memory [bytes] one scenario's results take from the chunk's output
+    to ``sweep.csv``: every column (index, cell, draw, grid values, drawn values, metrics,
+    conditions) as 8 bytes, three times (``SweepResult.columns``, the CLI's float copies, and
+    the table ``io.write_csv`` stacks from them)."""
+    n_columns = (3 + len(spec.axes) + len(METRIC_NAMES) + len(CONDITION_NAMES)
+                 + len(PHYSICAL_NAMES) + 5)  # fmt: skip
+    return 3 * 8 * n_columns
+
+
+def check_sweep_size(spec: SweepSpec, n_total: int, chunk_bytes: int = 0) -> None:
+    """Raise ``limits.TooLarge`` (a ``ValueError``) naming ``sweep.draws`` if the per-scenario
+    results of ``n_total`` scenarios (and a chunk's working set, ``chunk_bytes``) would not fit
+    in memory, or if the sweep's scenario indices would overflow int32. Nothing else of a sweep
+    grows with its size: the indices are generated chunk by chunk."""
+    per = result_bytes_per_scenario(spec)
+    grid = f" x {spec.n_cells} grid cells" if spec.axes else ""
+    what = (f"'sweep.draws' = {spec.draws}{grid} ({n_total:.3g} scenarios, their per-scenario "
+            "results)")  # fmt: skip
+    avail = limits.available_memory()
+    fit = "" if avail is None else (
+        f" (about {max(int((limits.MEMORY_FRACTION * avail - chunk_bytes) // per), 0):.3g} "
+        "scenarios fit)"
+    )  # fmt: skip
+    remedy = (f"use fewer draws{fit}, or sweep the first N scenarios only (piezojax sweep "
+              "--limit N, run_sweep(limit=N)) and the rest as separate sweeps")  # fmt: skip
+    if chunk_bytes > n_total * per:  # the chunk, not the results, takes the memory
+        what = f"'sweep.memory_mb' = {spec.memory_mb:g} (or sweep.chunk: one chunk's working set)"
+        remedy = "use a smaller sweep.memory_mb or sweep.chunk"
+    limits.check_memory(n_total * per + chunk_bytes, what, remedy)
+    limits.check_int32(spec.n_scenarios, f"'sweep.draws' = {spec.draws}{grid} "
+                       f"({spec.n_scenarios:.3g} scenarios)", "use fewer draws")  # fmt: skip
 
 
 @dataclasses.dataclass
@@ -546,6 +608,7 @@ def run_sweep(
     mesh: Mesh | None | str = "auto",
     progress: bool = False,
     limit: int | None = None,
+    long_run_s: float | None = None,
 ) -> SweepResult:
     """Evaluate every scenario of ``spec`` (or the first ``limit``) in chunks.
 
@@ -554,6 +617,11 @@ def run_sweep(
     chunks. The first chunk is compiled ahead of time and its compile time reported apart.
     ``settings.max_delay`` is raised to ``spec.max_delay`` when the sweep asks for longer sensor
     delays (the buffer only; results do not depend on it beyond that).
+
+    Memory: one chunk's working set plus the per-scenario result columns, preallocated once;
+    a sweep whose columns cannot fit is refused before anything is compiled
+    (``check_sweep_size``). A sweep projected, at the first chunk's rate, to take longer than
+    ``long_run_s`` (default ``limits.LONG_RUN_S``) says how long in a ``UserWarning``.
     """
     settings = with_max_delay(settings, spec)
     if mesh == "auto":
@@ -563,10 +631,10 @@ def run_sweep(
     n_total = spec.n_scenarios if limit is None else min(limit, spec.n_scenarios)
     C = chunk_size(settings, spec, itemsize, n_dev)
     C = min(C, int(math.ceil(max(n_total, 1) / n_dev) * n_dev))
+    check_sweep_size(spec, n_total, C * bytes_per_scenario(settings, spec, itemsize))
     cells = np.asarray(spec.cell_values(), jnp.result_type(params.plant.A))
     # host (NumPy) leaves: replicated inputs of the sharded function on every process
     params, scenario = jax.tree.map(np.asarray, (params, scenario))
-    starts = list(range(0, n_total, C))
     t0 = time.perf_counter()
     first = _put_indices(np.arange(C, dtype=np.int32) % max(n_total, 1), mesh)
     sig = jax.tree.map(lambda a: (jnp.shape(a), jnp.result_type(a)), (params, scenario, cells))
@@ -579,25 +647,31 @@ def run_sweep(
             _COMPILED.clear()
         _COMPILED[cache_key] = compiled
     compile_time = time.perf_counter() - t0
-    chunks = []
+    cols = None  # the result columns, allocated at the first chunk's dtypes
     bar = None
     if progress:
         from tqdm import tqdm
 
         bar = tqdm(total=n_total, unit="scenario", desc="sweep", leave=False)
+    eta = limits.Eta(f"this sweep of {n_total} scenarios",
+                     "interrupt it (Ctrl-C) and use fewer draws, or --limit N for a part of it",
+                     long_run_s, "scenarios")  # fmt: skip
     t1 = time.perf_counter()
-    for s0 in starts:
-        idx = np.arange(s0, s0 + C, dtype=np.int32)
+    for s0 in range(0, n_total, C):  # a range, not a list: nothing grows with the sweep's size
         n_real = min(C, n_total - s0)
+        idx = np.arange(s0, s0 + C, dtype=np.int64)
         idx[n_real:] = idx[0]  # pad the last chunk with a repeat, dropped below
-        out = _fetch(compiled(_put_indices(idx, mesh), params, scenario, cells))
-        chunks.append({k: v[:n_real] for k, v in out.items()})
+        out = _fetch(compiled(_put_indices(idx.astype(np.int32), mesh), params, scenario, cells))
+        if cols is None:
+            cols = {k: np.empty((n_total, *v.shape[1:]), v.dtype) for k, v in out.items()}
+        for k, v in out.items():
+            cols[k][s0 : s0 + n_real] = v[:n_real]
         if bar is not None:
             bar.update(n_real)
+        eta.update(s0 + n_real, n_total, time.perf_counter() - t1)
     wall = time.perf_counter() - t1
     if bar is not None:
         bar.close()
-    cols = {k: np.concatenate([c[k] for c in chunks]) for k in chunks[0]}
     index = np.arange(n_total)
     columns = dict(index=index, cell=index // spec.draws, draw=index % spec.draws)
     values = spec.cell_values()
@@ -764,7 +838,7 @@ def parse_sweep_config(raw: dict):
         [sweep.scenarios]        # scenarios.distribution_from_table
         ...
     """
-    from .config import ConfigError, split_config
+    from .config import ConfigError, integer, number, split_config
     from .scenarios import distribution_from_table
 
     config, sw = split_config(raw, "sweep", _SWEEP_KEYS, "a sweep config")
@@ -779,14 +853,14 @@ def parse_sweep_config(raw: dict):
         except ValueError as err:
             raise ConfigError(str(err)) from None
     ints = {}
-    for k, default in (("seed", 0), ("draws", 1), ("chunk", None), ("block", None)):
+    for k, default, low in (("seed", 0, 0), ("draws", 1, 1), ("chunk", None, 1),
+                            ("block", None, 1)):  # fmt: skip
         v = sw.get(k, default)
-        if v is not None and (isinstance(v, bool) or not isinstance(v, int) or v < 0):
-            raise ConfigError(f"'sweep.{k}' must be an integer >= 0, got {v!r}")
-        ints[k] = v
-    for k in ("chunk", "block"):
-        if ints[k] == 0:
-            raise ConfigError(f"'sweep.{k}' must be an integer >= 1, got 0")
+        ints[k] = v if v is None else integer("sweep", k, v, low)
+    # memory_mb sizes the chunks (a budget in MiB) and beta is the smooth maximum's sharpness:
+    # both finite and > 0 (a NaN budget cannot size anything)
+    reals = {k: number("sweep", k, sw.get(k, default), positive=True)
+             for k, default in (("memory_mb", 512.0), ("beta", 50.0))}  # fmt: skip
     if ints["block"] is not None and config.settings.n_steps % ints["block"]:
         raise ConfigError(
             f"'sweep.block' = {ints['block']} must divide the number of steps "
@@ -795,8 +869,8 @@ def parse_sweep_config(raw: dict):
     try:
         spec = SweepSpec(
             distribution=dist, axes=axes, draws=ints["draws"], seed=ints["seed"],
-            chunk=ints["chunk"], memory_mb=float(sw.get("memory_mb", 512.0)),
-            beta=float(sw.get("beta", 50.0)), block=ints["block"],
+            chunk=ints["chunk"], memory_mb=reals["memory_mb"], beta=reals["beta"],
+            block=ints["block"],
         )  # fmt: skip
     except ValueError as err:
         raise ConfigError(f"[sweep]: {err}") from None

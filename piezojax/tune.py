@@ -69,6 +69,7 @@ import numpy as np
 import optax
 from jax import Array
 
+from . import limits
 from ._pytree import replace
 from .closed_loop import LoopParams, Scenario, SimSettings
 from .scenarios import Draw, ScenarioDistribution, draw_keyed
@@ -279,6 +280,12 @@ class TuneSpec:
             v = getattr(self, n)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ValueError(f"tune.{n} must be an integer >= 1, got {v!r}")
+        for n in ("seed", "minibatch_seed"):  # NumPy's generators take seeds >= 0 only
+            v = getattr(self, n)
+            if n == "minibatch_seed" and v is None:
+                continue
+            if isinstance(v, bool) or not isinstance(v, int) or v < 0:
+                raise ValueError(f"tune.{n} must be an integer >= 0, got {v!r}")
         if self.batch > self.n_train:
             raise ValueError(f"tune.batch = {self.batch} exceeds the training set ({self.n_train})")
         for n in ("learning_rate", "clip_norm"):
@@ -308,9 +315,63 @@ def e0_bound(dist: ScenarioDistribution, params: LoopParams, scenario: Scenario)
 # Scenario sets
 
 
+#: The config key of each set's size (``TuneSpec.set_size``), for messages.
+SET_KEYS = dict(train="tune.sets.train", validation="tune.sets.validation", test="tune.sets.test")
+
+
+def _set_bytes(spec: TuneSpec, name: str, draw_bytes: int) -> int:
+    """An upper bound of one ``name``-set scenario's memory [bytes]: the drawn scenario three
+    times (the set, ``draw_keyed``'s temporaries and a chunk's copy), its evaluated metrics
+    before and after tuning (10 numbers, each kept per chunk and concatenated), and for the
+    test set its per-scenario lists in ``tune.json`` (9 metrics x 2 as Python floats and JSON
+    text, 64 bytes each)."""
+    return 3 * draw_bytes + 2 * 2 * 10 * 8 + (2 * 9 * 64 if name == "test" else 0)
+
+
+def check_tune_size(spec: TuneSpec, params: LoopParams, scenario: Scenario,
+                    settings: SimSettings, sets: tuple[str, ...] = tuple(SET_TAGS)) -> None:  # fmt: skip
+    """Raise ``limits.TooLarge`` (a ``ValueError``) naming the key if a tuning run cannot fit
+    in memory, before anything is drawn: the scenario ``sets`` (``tune.sets.*``, and int32
+    indices), the gradient of a minibatch (``tune.batch``: ``sweep.gradient_bytes`` per
+    scenario) and the history (``tune.iterations``: 4 entries per iteration, 3 and a gain
+    vector per validation, 64 bytes each as Python objects and in ``tune.json``)."""
+    from .scenarios import draw_bytes
+    from .sweep import gradient_bytes
+
+    itemsize = jnp.dtype(jnp.result_type(params.plant.A)).itemsize
+    s = with_delay(settings, spec)
+    per_draw = draw_bytes(spec.distribution, params, scenario, s.t_end)
+    sizes = {name: spec.set_size(name) * _set_bytes(spec, name, per_draw) for name in sets}
+    grad = spec.batch * gradient_bytes(s, itemsize, spec.checkpoint)
+    n_val = spec.iterations // spec.eval_every + 2
+    history = 64 * (4 * spec.iterations + n_val * (3 + spec.gains.dim))
+    total = sum(sizes.values()) + grad + history
+    # name the key that takes the most
+    parts = {**{SET_KEYS[k]: v for k, v in sizes.items()}, "tune.batch": grad,
+             "tune.iterations": history}  # fmt: skip
+    key = max(parts, key=parts.get)
+    value = {"tune.batch": spec.batch, "tune.iterations": spec.iterations,
+             **{SET_KEYS[k]: spec.set_size(k) for k in sets}}[key]  # fmt: skip
+    remedy = {"tune.batch": "use a smaller tune.batch, a shorter t_end, or tune.checkpoint = "
+              "true (the gradient then keeps one block of steps)",
+              "tune.iterations": "use fewer iterations (or tune in several runs, each from the "
+              "gains of the last tuned.toml)"}.get(key, "use smaller tune.sets")  # fmt: skip
+    limits.check_memory(total, f"'{key}' = {value} (with the rest of the tuning run)", remedy)
+    for name in sets:
+        n = spec.set_size(name)
+        limits.check_int32(n, f"'{SET_KEYS[name]}' = {n}", "use a smaller set")
+
+
 def draw_set(spec: TuneSpec, name: str, params: LoopParams, scenario: Scenario,
              t_end: float) -> Draw:  # fmt: skip
-    """The fixed ``name`` set ("train", "validation", "test") as one batched ``Draw``."""
+    """The fixed ``name`` set ("train", "validation", "test") as one batched ``Draw`` (refused
+    with ``limits.TooLarge`` where it cannot fit in memory)."""
+    from .scenarios import draw_bytes
+
+    n = spec.set_size(name)
+    per = _set_bytes(spec, name, draw_bytes(spec.distribution, params, scenario, t_end))
+    limits.check_memory(n * per, f"'{SET_KEYS[name]}' = {n}", "use a smaller set")
+    limits.check_int32(n, f"'{SET_KEYS[name]}' = {n}", "use a smaller set")
     key = jax.random.fold_in(jax.random.PRNGKey(spec.seed), SET_TAGS[name])
     idx = jnp.arange(spec.set_size(name))
     return draw_keyed(key, idx, spec.distribution, params, scenario, t_end)
@@ -442,9 +503,16 @@ class Tuner:
     def _chunked(self, fn, z, draws: Draw) -> dict[str, np.ndarray]:
         out = []
         n, C = _size(draws), self.spec.chunk
+        eta = limits.Eta(f"evaluating {n} scenarios", "interrupt it (Ctrl-C) and use smaller "
+                         "tune.sets", unit="scenarios")  # fmt: skip
+        t1 = None  # after the first chunk, which may include compilation
         for s in range(0, n, C):
             m = fn(jnp.asarray(z), _take(draws, slice(s, s + C)))
             out.append({k: np.asarray(m[k]) for k in (*REPORTED, "soft_max_ratio")})
+            if t1 is None:
+                t1, n1 = time.perf_counter(), min(s + C, n)
+            else:
+                eta.update(min(s + C, n) - n1, n - n1, time.perf_counter() - t1)
         return {k: np.concatenate([o[k] for o in out], axis=-1) for k in out[0]}
 
     def cost(self, m: dict, norm: dict) -> tuple[float, int]:
@@ -528,15 +596,18 @@ def gain_values(gm: GainMap, params: LoopParams) -> dict[str, float]:
 def tune(spec: TuneSpec, params: LoopParams, scenario: Scenario, settings: SimSettings,
          progress: bool = True, log: Callable[[str], None] | None = None,
          sets: dict | None = None, tuner: Tuner | None = None,
-         norm: dict | None = None) -> TuneResult:  # fmt: skip
+         norm: dict | None = None, long_run_s: float | None = None) -> TuneResult:  # fmt: skip
     """Tune ``spec.gains`` from the gains in ``params`` (module docstring).
 
     ``sets`` (optional): pre-drawn ``{"train", "validation", "test"}`` draws (default: drawn from
     ``spec.seed``); ``tuner`` a ``Tuner`` to reuse (same spec, settings and base); ``norm`` the
     objective's ``ise0``/``effort0`` (default: the initial gains' training means; pass one law's
     to give several laws the same objective). ``history["z"]`` holds the gains' ``z`` at every
-    validation."""
+    validation. A run that cannot fit in memory is refused before anything is drawn
+    (``check_tune_size``); one projected, after its first iterations, to take longer than
+    ``long_run_s`` (default ``limits.LONG_RUN_S``) says how long in a ``UserWarning``."""
     t0 = time.perf_counter()
+    check_tune_size(spec, params, scenario, settings, () if sets is not None else tuple(SET_TAGS))
     gm = spec.gains
     gm.check(params)
     z0 = gm.inverse(params)
@@ -559,6 +630,10 @@ def tune(spec: TuneSpec, params: LoopParams, scenario: Scenario, settings: SimSe
     hist["validation_nonfinite"].append(nb0)
     order, pos, sims = rng.permutation(n_train), 0, 0
     bar = _progress(spec.iterations, f"tune {settings.t_end:g} s x {spec.batch}", progress)
+    eta = limits.Eta(f"tuning for {spec.iterations} iterations",
+                     "interrupt it (Ctrl-C) and use fewer tune.iterations", long_run_s,
+                     "iterations")  # fmt: skip
+    t1 = None  # after the first iteration, which compiles the gradient step
     for it in range(1, spec.iterations + 1):
         if pos + spec.batch > n_train:
             order, pos = rng.permutation(n_train), 0
@@ -587,6 +662,10 @@ def tune(spec: TuneSpec, params: LoopParams, scenario: Scenario, settings: SimSe
         if bar is not None:
             bar.set_postfix(train=f"{float(value):.4g}", val=f"{hist['validation'][-1]:.4g}")
             bar.update()
+        if t1 is None:
+            t1 = time.perf_counter()
+        else:
+            eta.update(it - 1, spec.iterations - 1, time.perf_counter() - t1)
     if bar is not None:
         bar.close()
     z_best = np.asarray(best_val)
@@ -681,7 +760,7 @@ def parse_tune_config(raw: dict):
 
     Returns ``(config, spec, extras)`` with ``extras`` the ``random_search`` table.
     """
-    from .config import ConfigError, split_config
+    from .config import ConfigError, integer, number, split_config
     from .scenarios import distribution_from_table
 
     config, tt = split_config(raw, "tune", _TUNE_KEYS, "a tuning config")
@@ -715,6 +794,11 @@ def parse_tune_config(raw: dict):
     for k in sets:
         if k not in _SET_KEYS:
             raise ConfigError(f"unknown key 'tune.sets.{k}'; allowed: {', '.join(_SET_KEYS)}")
+        integer("tune.sets", k, sets[k], 1)
+    for k, low in (("seed", 0), ("minibatch_seed", 0), ("iterations", 1), ("batch", 1),
+                   ("eval_every", 1), ("chunk", 1)):  # fmt: skip
+        if k in tt:
+            integer("tune", k, tt[k], low)
     ob = dict(tt.get("objective", {}))
     fields = {f.name for f in dataclasses.fields(Objective)}
     for k in ob:
@@ -728,6 +812,17 @@ def parse_tune_config(raw: dict):
             raise ConfigError(
                 f"unknown key 'tune.random_search.{k}'; allowed: {', '.join(_RANDOM_KEYS)}"
             )
+    # seeds of NumPy generators (>= 0), and the random budget as a multiple of the gradient
+    # run's simulations (> 0: a zero budget compares with nothing)
+    if "seeds" in rs:
+        seeds = rs["seeds"]
+        if not isinstance(seeds, list) or not seeds:
+            raise ConfigError(f"'tune.random_search.seeds' must be a non-empty list of integers "
+                              f">= 0, got {seeds!r}")  # fmt: skip
+        for v in seeds:
+            integer("tune.random_search", "seeds", v, 0)
+    if "budget_factor" in rs:
+        number("tune.random_search", "budget_factor", rs["budget_factor"], positive=True)
     try:
         gm = GainMap(tuple(names), tuple(box), e0_bound(dist, config.params, config.scenario),
                      float(tt.get("margin", 1e-3)))  # fmt: skip
@@ -742,6 +837,10 @@ def parse_tune_config(raw: dict):
         gm.inverse(config.params)
     except (TypeError, ValueError) as err:
         raise ConfigError(f"[tune]: {err}") from None
+    try:
+        check_tune_size(spec, config.params, config.scenario, config.settings)
+    except limits.TooLarge as err:
+        raise ConfigError(str(err)) from None
     return config, spec, rs
 
 

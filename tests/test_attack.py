@@ -120,3 +120,32 @@ def test_cli_attack_writes_its_files(tmp_path, loop):
     bad.write_text(short_text("\n[attack]\nstarts = 0\n"))
     rc, _, stderr = run_cli("attack", bad, "--out", tmp_path / "o2")
     assert rc == 2 and "attack.starts" in stderr
+
+
+def test_spacing_past_the_horizon_and_starts_that_cannot_fit_are_refused(loop):
+    import tomllib
+
+    from piezojax.attack import check_attack
+    from piezojax.cli_sweep import parse_attack_config
+    from piezojax.config import ConfigError
+
+    def refused(extra):
+        with pytest.raises(ConfigError) as err:
+            parse_attack_config(tomllib.loads(short_text("\n[attack]\n" + extra)))
+        return str(err.value)
+
+    # t_end = 0.4 s: knots 0.5 s apart would have the second past the horizon
+    msg = refused("spacing = 0.5\n")
+    assert msg.startswith("'attack.spacing' = 0.5 s is longer than simulation.t_end = 0.4 s"), msg
+    parse_attack_config(tomllib.loads(short_text("\n[attack]\nspacing = 0.4\n")))  # = t_end: ok
+    msg = refused("starts = 1000000000000\n")
+    assert msg.startswith("'attack.starts' = 1000000000000") and "of memory" in msg, msg
+    # the API refuses the same before drawing a start
+    _, _, settings = loop
+    with pytest.raises(ValueError, match="'attack.spacing'"):
+        check_attack(AttackSpec(spacing=1.0), settings)
+    # one wording for every count: bisection_steps may be 0, starts may not
+    assert "attack.bisection_steps must be an integer >= 0, got -1" in refused(
+        "bisection_steps = -1\n"
+    )
+    assert "attack.starts must be an integer >= 1, got 0" in refused("starts = 0\n")

@@ -54,7 +54,7 @@ def test_paper_config_is_the_nominal_run():
     cfg = load_config(PAPER)
     p = cfg.params
     assert cfg.dtype == "float64" and p.plant.A.dtype == np.float64
-    assert p.plant.as_dict() == pytest.approx(TABLE_I[1], rel=1e-15)
+    assert p.plant.as_dict() == pytest.approx(TABLE_I[1], rel=0, abs=0)  # read, no arithmetic
     c = force_coefficients(p.plant)
     # SPEC §1 prints a1..a5 of set 1 to 6 decimals: agreement to half a unit of the last digit.
     expected = dict(a1=1.035957, a2=0.828055, a3=0.221524, a4=0.768640, a5=0.205629)
@@ -100,7 +100,8 @@ def test_model_section_can_name_another_set(raw):
 
 def test_plant_by_physical_keys_and_set_overrides(raw):
     raw["plant"] = dict(TABLE_I[1])
-    assert parse_config(raw).params.plant.as_dict() == pytest.approx(TABLE_I[1], rel=1e-15)
+    got = parse_config(raw).params.plant.as_dict()
+    assert got == pytest.approx(TABLE_I[1], rel=0, abs=0)  # read, no arithmetic
     raw["plant"] = {"set": 1, "A": 0.5}
     P = parse_config(raw).params.plant
     assert float(P.A) == 0.5 and float(P.B) == TABLE_I[1]["B"]
@@ -407,3 +408,13 @@ def test_float64_config_while_x64_disabled(raw, x64_disabled):
 
 def test_x64_restored_after_toggle():
     assert jax.config.jax_enable_x64  # the fixture above put it back (conftest enables it)
+
+
+@pytest.mark.parametrize("value", [-1.0, 0.0])
+def test_gain_domain_is_worded_like_every_other_number(raw, value):
+    # l <= 0 is one condition, one message (not ">= 0" for -1 and "> 0" for 0)
+    raw["controller"]["l"] = value
+    assert refused(raw) == f"'controller.l' must be > 0, got {value!r}"
+    raw["controller"]["l"] = 0.65
+    raw["controller"]["k1"] = value - 1.0
+    assert refused(raw) == f"'controller.k1' must be >= 0, got {value - 1.0!r}"

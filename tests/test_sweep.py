@@ -18,6 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from rounding import rounding_rtol
 
 from piezojax import cli, simulate, trajectory_metrics
 from piezojax.config import ConfigError
@@ -31,6 +32,7 @@ from piezojax.scenarios import (
 )
 from piezojax.sweep import (
     METRIC_NAMES,
+    SweepSpec,
     bytes_per_scenario,
     chunk_size,
     evaluate_one,
@@ -38,6 +40,7 @@ from piezojax.sweep import (
     parse_sweep_config,
     probability_map,
     reproduce,
+    result_bytes_per_scenario,
     run_sweep,
     summarize,
 )
@@ -92,9 +95,12 @@ def chunked(sweep_config):
 
 
 def assert_columns_equal(a, b, names=METRIC_NAMES, rtol=1e-12):
+    # two programs over the sweep's 300 euler steps: rtol >= rounding.rounding_rtol (2.7e-13)
+    # of a metric's scale, the column's largest finite value (entries near 0: u_min, ...)
     for k in names:
         x, y = np.asarray(a[k], float), np.asarray(b[k], float)
-        np.testing.assert_allclose(x, y, rtol=rtol, atol=1e-14, err_msg=k)
+        scale = np.max(np.abs(y[np.isfinite(y)]), initial=0.0)
+        np.testing.assert_allclose(x, y, rtol=rtol, atol=rtol * scale, err_msg=k)
 
 
 def test_online_metrics_equal_trajectory_metrics():
@@ -109,11 +115,14 @@ def test_online_metrics_equal_trajectory_metrics():
     got = om(d.params, d.scenario, s, d.noise_std, d.noise_key, block=30, u_limit=u_lim)
     assert float(ref["voltage_excess"]) > 0 and float(ref["ise_u_dot"]) > 0
     for k in ref:
-        if k in got:  # iae, ise, ise_u_dot, ...: the same trapezoid summed in another order
-            np.testing.assert_allclose(float(got[k]), float(ref[k]), rtol=1e-13, err_msg=k)
+        if k in got:  # iae, ise, ise_u_dot, ...: of one-signed integrands that two programs
+            # compute (rounding.rounding_rtol, x2 for squares), summed in another order (n ulps)
+            rtol = 2 * rounding_rtol(s) + s.n_steps * np.finfo(float).eps
+            np.testing.assert_allclose(float(got[k]), float(ref[k]), rtol=rtol, err_msg=k)
     # the same maximum of the same u, computed by two programs: bitwise under the per-thunk
-    # runtime, within a few ulps with the small-loop kernels (xla_flags; 1.4e-16 measured)
-    assert float(got["max_abs_u"]) == pytest.approx(float(jnp.max(jnp.abs(traj["u"]))), rel=1e-14)
+    # runtime, not with the small-loop kernels (xla_flags): |max|a| - max|b|| <= max|a - b|
+    want = float(jnp.max(jnp.abs(traj["u"])))
+    assert float(got["max_abs_u"]) == pytest.approx(want, rel=rounding_rtol(s))
     # the smooth maximum bounds max|e|/l from above, within log(N + 1)/beta
     r = float(ref["max_abs_e"]) / float(config.params.controller.l)
     assert r <= float(got["soft_max_ratio"]) <= r + np.log(s.n_steps + 1) / 50.0
@@ -132,8 +141,10 @@ def test_chunked_equals_unchunked_and_vmap_equals_loop(sweep_config, chunked):
         m = one(spec.seed, jnp.int32(i), spec, config.params, config.scenario, config.settings,
                 cells)  # fmt: skip
         for k in METRIC_NAMES:
-            np.testing.assert_allclose(float(m[k]), float(chunked.columns[k][i]), rtol=1e-12,
-                                       atol=1e-14, err_msg=f"{k} of scenario {i}")  # fmt: skip
+            col = np.asarray(chunked.columns[k], float)  # as assert_columns_equal
+            atol = 1e-12 * np.max(np.abs(col[np.isfinite(col)]), initial=0.0)
+            np.testing.assert_allclose(float(m[k]), col[i], rtol=1e-12, atol=atol,
+                                       err_msg=f"{k} of scenario {i}")  # fmt: skip
     # the sweep is not trivial: some scenarios hold the barrier and some break it
     held = chunked.columns["barrier_held"]
     assert held.any() and not held.all()
@@ -174,7 +185,17 @@ def test_reproduce_matches_the_row(sweep_config, chunked):
     d, noise = reproduce(spec, config.params, config.scenario, config.settings, i)
     traj = simulate(d.params, d.scenario, config.settings, noise, check=False)
     m = trajectory_metrics(traj, config.params.controller.l)
-    np.testing.assert_allclose(float(m["max_abs_e"]), chunked.columns["max_abs_e"][i], rtol=1e-12)
+    # two programs: rounding.rounding_rtol times the growth (>= 1) of a perturbation in this run
+    # (the row of the largest error may break the barrier, where a perturbation grows), that
+    # of e(0) moved by 1e-7 of max|e|
+    e = np.asarray(traj["e"])
+    eta = 1e-7 * np.max(np.abs(e))
+    sc = dataclasses.replace(d.scenario, f0=d.scenario.f0 + eta)
+    moved = np.asarray(simulate(d.params, sc, config.settings, noise, check=False)["e"])
+    growth = max(1.0, float(np.max(np.abs(moved - e))) / eta)
+    want = chunked.columns["max_abs_e"][i]
+    rtol = growth * rounding_rtol(config.settings)
+    np.testing.assert_allclose(float(m["max_abs_e"]), want, rtol=rtol)
 
 
 def test_chunk_size_from_memory_budget_is_horizon_independent(sweep_config):
@@ -291,3 +312,38 @@ def test_compiled_memory_is_flat_in_the_horizon(sweep_config):
         mem = c.memory_analysis()
         sizes.append(mem.temp_size_in_bytes + mem.output_size_in_bytes)
     assert sizes[1] <= 1.1 * sizes[0], sizes
+
+
+def test_counts_and_budgets_are_refused_with_one_wording():
+    base = PAPER.read_text() + "\n[sweep]\n"
+
+    def message(extra):
+        with pytest.raises(ConfigError) as err:
+            parse_sweep_config(tomllib.loads(base + extra))
+        return str(err.value)
+
+    # draws < 1 is one condition, one message, as for chunk and block; seeds may be 0
+    for v in (-1, 0):
+        assert message(f"draws = {v}\n") == f"'sweep.draws' must be an integer >= 1, got {v}"
+        assert message(f"chunk = {v}\n") == f"'sweep.chunk' must be an integer >= 1, got {v}"
+    assert message("seed = -1\n") == "'sweep.seed' must be an integer >= 0, got -1"
+    # a NaN budget sized nothing (int(nan)); <= 0 sized one-scenario chunks silently
+    assert message("memory_mb = nan\n") == "'sweep.memory_mb' must be a finite number, got nan"
+    for v in (0, -5.0):
+        assert message(f"memory_mb = {v}\n") == f"'sweep.memory_mb' must be > 0, got {v!r}"
+    with pytest.raises(ValueError, match="memory_mb must be > 0"):
+        SweepSpec(memory_mb=0.0)
+
+
+def test_results_estimate_counts_every_column(sweep_config, chunked):
+    _, spec = sweep_config
+    # every column of the result, 8 bytes, three copies (result, float copy, CSV table)
+    assert result_bytes_per_scenario(spec) >= 3 * 8 * len(chunked.columns)
+
+
+def test_a_long_sweep_says_how_long_after_its_first_chunk(sweep_config, chunked):
+    config, spec = sweep_config  # chunked's spec and settings: its compiled chunk is reused
+    with pytest.warns(UserWarning, match=r"this sweep of 12 scenarios will take about .* more at "):
+        again = run_sweep(spec, config.params, config.scenario, config.settings, mesh=None,
+                          long_run_s=0.0)  # fmt: skip
+    assert_columns_equal(again.columns, chunked.columns, rtol=0.0)  # the same program: bitwise

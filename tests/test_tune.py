@@ -12,6 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 import pytest
+from rounding import derivative_atol, rounding_rtol
 
 from piezojax.cli import main
 from piezojax.closed_loop import simulate
@@ -242,8 +243,11 @@ def test_evaluate_equals_simulate_with_the_tuned_gains(problem, tuner):
         pp = dataclasses.replace(d.params, observer=p.observer, controller=p.controller)
         tr = simulate(pp, d.scenario, s, noise_sequence(d, s.n_steps + 1))
         ref = trajectory_metrics(tr, pp.controller.l, u_limit=spec.objective.u_limit)
+        # two programs' one-signed integrands (rounding.rounding_rtol, x2 for squares) summed
+        # in another order (n ulps)
+        rtol = 2 * rounding_rtol(s) + s.n_steps * np.finfo(float).eps
         for k in ("ise", "iae", "max_abs_e", "ise_u_dot", "voltage_excess"):
-            np.testing.assert_allclose(m[k][i], float(ref[k]), rtol=1e-11, err_msg=k)
+            np.testing.assert_allclose(m[k][i], float(ref[k]), rtol=rtol, err_msg=k)
 
 
 def test_gradient_matches_finite_differences(problem, tuner):
@@ -276,8 +280,12 @@ def test_checkpointed_blocks_give_the_same_gradient(problem, tuner):
     z = jnp.asarray(spec.gains.inverse(config.params)) + 0.1
     v0, g0, _ = tuner._grad_step(z, batch, norm)
     v1, g1, _ = ck._grad_step(z, batch, norm)
-    np.testing.assert_allclose(float(v1), float(v0), rtol=1e-13)
-    np.testing.assert_allclose(np.asarray(g1), np.asarray(g0), rtol=1e-10, atol=1e-14)
+    # two programs: an objective of one-signed integrals, as in the metrics test above, and
+    # its gradient (rounding.derivative_atol)
+    rtol = 2 * rounding_rtol(s) + s.n_steps * np.finfo(float).eps
+    np.testing.assert_allclose(float(v1), float(v0), rtol=rtol)
+    g0 = np.asarray(g0)
+    np.testing.assert_allclose(np.asarray(g1), g0, rtol=0, atol=derivative_atol(g0, s))
 
 
 def test_a_diverging_scenario_is_reported_not_averaged(problem, tuner):
@@ -294,8 +302,11 @@ def test_a_diverging_scenario_is_reported_not_averaged(problem, tuner):
     keep = jax.tree.map(lambda a: a[jnp.asarray([0, 2, 3])], batch)
     v3, g3, _ = tuner._grad_step(z, keep, norm)
     assert np.isfinite(float(value)) and np.all(np.isfinite(np.asarray(g)))
-    np.testing.assert_allclose(float(value), float(v3), rtol=1e-12)
-    np.testing.assert_allclose(np.asarray(g), np.asarray(g3), rtol=1e-10, atol=1e-14)
+    # two programs (another batch): as in test_checkpointed_blocks_give_the_same_gradient
+    rtol = 2 * rounding_rtol(s) + s.n_steps * np.finfo(float).eps
+    np.testing.assert_allclose(float(value), float(v3), rtol=rtol)
+    g3 = np.asarray(g3)
+    np.testing.assert_allclose(np.asarray(g), g3, rtol=0, atol=derivative_atol(g3, s))
     # an evaluation whose every scenario diverged has no objective (not 0: it must never win)
     fake = {k: np.ones(3) for k in ("ise", "ise_u_dot", "voltage_excess", "soft_max_ratio")}
     c, n_bad = tuner.cost(dict(fake, finite=np.zeros(3, bool)), norm)
@@ -324,7 +335,9 @@ def test_tuning_lowers_the_objective_and_random_search_uses_the_same_box(problem
     train = draw_set(spec, "train", config.params, config.scenario, s.t_end)
     norm = normalisers(tuner.evaluate(spec.gains.inverse(config.params), train))
     c = tuner.cost(tuner.evaluate(rs["best_z"], train), norm)[0]
-    assert c == pytest.approx(rs["best_cost"], rel=1e-12)
+    # two programs: as in test_checkpointed_blocks_give_the_same_gradient
+    rtol = 2 * rounding_rtol(s) + s.n_steps * np.finfo(float).eps
+    assert c == pytest.approx(rs["best_cost"], rel=rtol)
 
 
 def test_sliding_mode_sign_is_smoothed_only_while_training():
@@ -373,3 +386,37 @@ def test_cli_tune_writes_a_config_simulate_runs(tmp_path, capsys):
     assert main(["tune", str(cfg), "--out", str(tmp_path / "o2")]) == 2
     err = capsys.readouterr().err.strip()
     assert "tune.steps" in err and len(err.splitlines()) == 1
+
+
+def test_seeds_budgets_and_sizes_that_cannot_run_are_refused():
+    def message(text):
+        with pytest.raises(ConfigError) as err:
+            parse_tune_config(tomllib.loads(text))
+        return str(err.value)
+
+    rs = "\n[tune.random_search]\n"
+    assert message(tune_text(extra=rs + "seeds = [0, -1]\n")) == (
+        "'tune.random_search.seeds' must be an integer >= 0, got -1"
+    )
+    assert message(tune_text(extra=rs + "budget_factor = 0\n")) == (
+        "'tune.random_search.budget_factor' must be > 0, got 0"
+    )
+    assert message(tune_text().replace("seed = 3", "seed = -1")) == (
+        "'tune.seed' must be an integer >= 0, got -1"
+    )
+    assert message(tune_text().replace("train = 8", "train = 0")) == (
+        "'tune.sets.train' must be an integer >= 1, got 0"
+    )
+    # sizes: refused while parsing, before a scenario is drawn or a step is compiled
+    msg = message(tune_text().replace("train = 8", "train = 1000000000000"))
+    assert msg.startswith("'tune.sets.train' = 1000000000000") and "of memory" in msg, msg
+    msg = message(tune_text().replace("iterations = 6", "iterations = 1000000000000"))
+    assert msg.startswith("'tune.iterations' = 1000000000000") and "use fewer iterations" in msg
+
+
+def test_a_long_tuning_run_says_how_long(problem, tuner):
+    config, spec, _ = problem
+    short = dataclasses.replace(spec, iterations=3)
+    with pytest.warns(UserWarning, match=r"tuning for 3 iterations will take about .* more at "):
+        tune(short, config.params, config.scenario, config.settings, progress=False,
+             tuner=tuner, long_run_s=0.0)  # fmt: skip
