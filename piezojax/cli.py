@@ -39,7 +39,15 @@ import numpy as np
 from . import __version__
 from .closed_loop import SIGNAL_NAMES, SimulationDiverged, simulate
 from .config import Config, ConfigError, load_config
-from .io import OutputDir, OutputExistsError, discard_all, write_bytes, write_csv, write_json
+from .io import (
+    OutputDir,
+    OutputExistsError,
+    closing,
+    discard_all,
+    write_bytes,
+    write_csv,
+    write_json,
+)
 from .metrics import trajectory_metrics
 from .xla_flags import use_small_loops
 
@@ -139,12 +147,17 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def error(message: str) -> None:
-    """Print ``piezojax: error: <message>`` as one line on stderr."""
+    """Print ``piezojax: error: <message>`` as one line on stderr (nothing once interrupted:
+    the worker's failure to write into a discarded directory is not news)."""
+    if closing():
+        return
     print(f"{PROG}: error: {_one_line(message)}", file=sys.stderr)
 
 
 def warn(message: str) -> None:
-    """Print ``piezojax: warning: <message>`` as one line on stderr."""
+    """Print ``piezojax: warning: <message>`` as one line on stderr (nothing once interrupted)."""
+    if closing():
+        return
     print(f"{PROG}: warning: {_one_line(message)}", file=sys.stderr)
 
 

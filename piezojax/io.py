@@ -254,6 +254,11 @@ class OutputDir:
             shutil.rmtree(trash, ignore_errors=True)
 
 
+def closing() -> bool:
+    """Whether the process is ending after an interrupt (``discard_all(closing=True)``)."""
+    return _CLOSING.is_set()
+
+
 def discard_all(*, closing: bool = False) -> None:
     """Discard every staged output directory not yet committed (errors, Ctrl-C). With
     ``closing`` (the process is about to end), :func:`atomic_path` writes nothing more."""
