@@ -112,7 +112,8 @@ def force_physical(
 
     $a_4 = a_2/d_p$, $a_5 = a_3/d_p$, $e_2 = c_{ob}/a_4$, $k_{ob} = a_5 e_2$,
     $p = (a_1 e_2 - \alpha_1)/k_{ob}$, $\alpha_2 = e_2 - p\,c_{ob}$, $A = \tilde A/a_5$,
-    $\Gamma = \tilde\Gamma a_5$, $h(0) = \tilde h(0)/a_5$.
+    $\Gamma = \tilde\Gamma$ (gauge-invariant: $h \to c h$ leaves $B$ and $\Gamma$ unchanged),
+    $h(0) = \tilde h(0)/a_5$.
     """
     a4 = p["a2"] / d_p
     a5 = p["a3"] / d_p
