@@ -9,7 +9,14 @@ STAMP := $(VENV)/.installed
 TEST_WORKERS ?= auto
 XDIST := -n $(TEST_WORKERS) --dist worksteal
 
-.PHONY: demo test test-slow lint bench clean
+.PHONY: demo test test-slow test-oldest lint bench clean
+
+# The oldest versions that pyproject.toml admits: every dependency (and the build backend) pinned
+# to its lower bound (tools/oldest_constraints.py), in a venv of its own; test-oldest runs the
+# lint and the suite there, so that each lower bound is one the suite has passed with.
+VENV_OLDEST := .venv-oldest
+PY_OLDEST := $(VENV_OLDEST)/bin/python
+STAMP_OLDEST := $(VENV_OLDEST)/.installed
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -25,6 +32,21 @@ test: $(STAMP) lint
 
 test-slow: $(STAMP)
 	$(PY) -m pytest -q $(XDIST) -m slow
+
+$(STAMP_OLDEST): pyproject.toml tools/oldest_constraints.py
+	rm -rf $(VENV_OLDEST)
+	$(PYTHON) -m venv $(VENV_OLDEST)
+	$(PY_OLDEST) -m pip install --quiet --upgrade pip
+	$(PY_OLDEST) tools/oldest_constraints.py > $(VENV_OLDEST)/constraints.txt
+	$(PY_OLDEST) -m pip install --quiet -c $(VENV_OLDEST)/constraints.txt setuptools wheel
+	$(PY_OLDEST) -m pip install --quiet --no-build-isolation -c $(VENV_OLDEST)/constraints.txt \
+		-e ".[test]"
+	touch $(STAMP_OLDEST)
+
+test-oldest: $(STAMP_OLDEST)
+	$(VENV_OLDEST)/bin/ruff check piezojax tests experiments
+	$(VENV_OLDEST)/bin/ruff format --check piezojax tests experiments
+	$(PY_OLDEST) -m pytest -q $(XDIST)
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check piezojax tests experiments

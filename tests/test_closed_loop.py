@@ -12,6 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from reference_loop import SINES, _paper_disturbance, _sines, sampled_reference
+from rounding import rounding_atol
 
 from piezojax import (
     ControllerGains,
@@ -198,9 +199,9 @@ def test_vmap_equals_python_loop():
     for i, one in enumerate(loop):
         for name in ("f", "e", "u", "h", "h_hat", "delta_hat", "sigma2"):
             # same arithmetic, batched: XLA may vectorise transcendentals differently (a few
-            # ulps), amplified by a stable loop over 2000 steps -> 1e-11 relative of the scale
+            # ulps) over 2000 steps: rounding.rounding_atol
             a, b = np.asarray(batched[name])[i], np.asarray(one[name])
-            np.testing.assert_allclose(a, b, rtol=0, atol=1e-11 * max(1.0, np.abs(b).max()))
+            np.testing.assert_allclose(a, b, rtol=0, atol=rounding_atol(b, st))
         assert int(batched.nonfinite_step[i]) == -1
     # and the batch really differs between members (the test is not vacuous)
     assert np.abs(np.asarray(batched["f"])[0] - np.asarray(batched["f"])[1]).max() > 1e-2

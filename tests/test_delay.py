@@ -11,6 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from reference_loop import SINES, _sines, sampled_reference
+from rounding import rounding_atol, rounding_rtol
 
 from piezojax import (
     LoopParams,
@@ -51,7 +52,9 @@ def test_zero_delay_is_the_undelayed_loop_exactly(mode):
     for delay in (None, 0):
         got = simulate(params, sc, st.replace(max_delay=3), noise, delay=delay)
         for k, v in ref.signals.items():
-            np.testing.assert_array_equal(np.asarray(got[k]), np.asarray(v), err_msg=k)
+            # another program (the delay buffer): rounding only (rounding.rounding_atol)
+            np.testing.assert_allclose(np.asarray(got[k]), np.asarray(v), rtol=0,
+                                       atol=rounding_atol(v, st), err_msg=k)  # fmt: skip
 
 
 def test_invalid_delays_raise():
@@ -99,7 +102,8 @@ def test_paper_mode_delay_changes_the_error_and_vmaps():
     for d in range(6):
         one = simulate(params, sc, st, delay=d)
         for k in st.save:
-            np.testing.assert_allclose(batched[k][d], np.asarray(one[k]), rtol=1e-12, atol=1e-14)
+            want = np.asarray(one[k])  # batched against one: rounding (rounding.rounding_atol)
+            np.testing.assert_allclose(batched[k][d], want, rtol=0, atol=rounding_atol(want, st))
     e0, e5 = np.asarray(batched["e"][0]), np.asarray(batched["e"][5])
     assert np.abs(e0 - e5).max() > 1e-3
 
@@ -110,8 +114,12 @@ def test_online_metrics_with_delay_equal_trajectory_metrics():
     om = jax.jit(online_metrics, static_argnames=("settings", "block"))
     got = om(params, sc, st, block=20, delay=3)
     want = trajectory_metrics(simulate(params, sc, st, delay=3), float(params.controller.l))
-    for k in ("iae", "max_abs_e"):
-        np.testing.assert_allclose(float(got[k]), float(want[k]), rtol=1e-12, err_msg=k)
+    # two programs: |e| differs by <= rounding_rtol(st) max|e| (rounding.rounding_atol), so
+    # max|e| by that, and iae by t_end times that plus its sum's rounding (n_steps ulps)
+    tol = rounding_rtol(st) * float(want["max_abs_e"])
+    np.testing.assert_allclose(float(got["max_abs_e"]), float(want["max_abs_e"]), rtol=0, atol=tol)
+    tol_iae = st.t_end * tol + st.n_steps * np.finfo(float).eps * float(want["iae"])
+    np.testing.assert_allclose(float(got["iae"]), float(want["iae"]), rtol=0, atol=tol_iae)
 
 
 def test_drawn_delay_leaves_the_other_draws_unchanged():
@@ -167,7 +175,8 @@ def test_sweep_grid_over_sensor_delay():
     assert int(d.delay) == 5
     m = trajectory_metrics(simulate(d.params, d.scenario, st, noise, delay=int(d.delay)),
                            float(config.params.controller.l))  # fmt: skip
-    np.testing.assert_allclose(float(m["max_abs_e"]), c["max_abs_e"][5], rtol=1e-12)
+    # the sweep's program against simulate: max|e| to rounding (rounding.rounding_rtol)
+    np.testing.assert_allclose(float(m["max_abs_e"]), c["max_abs_e"][5], rtol=rounding_rtol(st))
     # paired: the same draw in every cell, only the delay differs
     np.testing.assert_array_equal(c["plant.A"][0::2], c["plant.A"][0])
     with pytest.raises(ConfigError, match="sensor"):

@@ -11,6 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from reference_loop import SINES, _sines, sampled_reference
+from rounding import rounding_atol
 
 from piezojax import LoopParams, Scenario, SimSettings, Squdel, SumOfSines, parameter_set, simulate
 from piezojax.drive_plants import CreepPlantParams, PIPlantParams, TwoPolePlantParams
@@ -45,9 +46,9 @@ def test_zero_play_weights_are_the_linear_plant(mode):
     model = LoopParams.create(P)
     a = simulate(dataclasses.replace(model, plant=lin), _scenario(), st)
     b = simulate(dataclasses.replace(model, plant=_pi(P, np.zeros(4), P.d_p)), _scenario(), st)
-    for k in STATES:
-        np.testing.assert_allclose(np.asarray(b[k]), np.asarray(a[k]), rtol=0, atol=1e-12,
-                                   err_msg=k)  # fmt: skip
+    for k in STATES:  # the same loop, arranged otherwise: rounding (rounding.rounding_atol)
+        np.testing.assert_allclose(np.asarray(b[k]), np.asarray(a[k]), rtol=0,
+                                   atol=rounding_atol(a[k], st), err_msg=k)  # fmt: skip
 
 
 def _reference_rate(pi):
@@ -119,7 +120,9 @@ def test_vmap_over_pi_plants_equals_a_loop():
                                        check=False)["f"])(batch)  # fmt: skip
     for i, pl in enumerate(plants):
         f = simulate(dataclasses.replace(base, plant=pl), _scenario(), st)["f"]
-        np.testing.assert_allclose(np.asarray(out[i]), np.asarray(f), rtol=1e-13, atol=1e-14)
+        # batched against one: rounding (rounding.rounding_atol)
+        np.testing.assert_allclose(np.asarray(out[i]), np.asarray(f), rtol=0,
+                                   atol=rounding_atol(f, st))  # fmt: skip
 
 
 def _loop_form(P):
@@ -139,9 +142,9 @@ def test_creep_plant_without_creep_is_the_classical_plant(mode):
     st = SimSettings(t_end=2.0, mode=mode, method="dopri5")
     base = LoopParams.create(P)
     a, b = simulate(base, sc, st), simulate(dataclasses.replace(base, plant=cr), sc, st)
-    for k in STATES:
-        np.testing.assert_allclose(np.asarray(b[k]), np.asarray(a[k]), rtol=0, atol=1e-12,
-                                   err_msg=k)  # fmt: skip
+    for k in STATES:  # the same loop, arranged otherwise: rounding (rounding.rounding_atol)
+        np.testing.assert_allclose(np.asarray(b[k]), np.asarray(a[k]), rtol=0,
+                                   atol=rounding_atol(a[k], st), err_msg=k)  # fmt: skip
 
 
 def _bw_reference_rate(c, kind):

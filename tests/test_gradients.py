@@ -7,6 +7,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from rounding import DERIVATIVE_ULPS, derivative_atol, rounding_atol
 
 from piezojax import (
     ControllerGains,
@@ -102,11 +103,14 @@ def test_batched_and_second_order_derivatives():
         loop = np.stack([grad(x) for x in xs])
         for how in (jax.grad, jax.jacfwd):
             batched = jax.jit(jax.vmap(how(lambda x: _ise(x, st))))(xs)
-            np.testing.assert_allclose(batched, loop, rtol=1e-12, atol=0, err_msg=f"{n} {how}")
+            np.testing.assert_allclose(batched, loop, rtol=0, atol=derivative_atol(loop, st),
+                                       err_msg=f"{n} {how}")  # fmt: skip
     hess = jax.jit(jax.hessian(lambda x: _ise(x, st)))(jnp.asarray(X0))
     stored = jax.jit(jax.hessian(lambda x: _ise(x, st.replace(remat_step=False))))(jnp.asarray(X0))
     assert np.all(np.isfinite(hess))
-    np.testing.assert_allclose(hess, stored, rtol=1e-10, atol=1e-14 * np.max(np.abs(stored)))
+    # second order: the tangent of a tangent, again ~3x the operations (rounding.py)
+    tol = rounding_atol(stored, st, ulps=4 * DERIVATIVE_ULPS)
+    np.testing.assert_allclose(hess, stored, rtol=0, atol=tol)
 
 
 def _residuals_per_step(settings):
@@ -142,7 +146,9 @@ def test_checkpoint_blocks_cover_every_step():
         b = simulate(params, sc, st.replace(checkpoint=True)).signals
         for k in a:
             assert a[k].shape == (st.n_steps + 1,)
-            np.testing.assert_array_equal(a[k], b[k], err_msg=f"{t_end} {k}")
+            # another program (a scan of blocks): rounding only (rounding.rounding_atol)
+            np.testing.assert_allclose(a[k], b[k], rtol=0, atol=rounding_atol(a[k], st),
+                                       err_msg=f"{t_end} {k}")  # fmt: skip
 
 
 def test_sampled_mode_gradient_finite_and_matches_fd():

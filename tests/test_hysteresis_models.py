@@ -9,6 +9,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from rounding import rounding_atol
 from scipy.integrate import solve_ivp
 from scipy.signal import lsim
 
@@ -98,8 +99,9 @@ def test_gbw_at_n1_is_the_classical_model():
     rec = sine_record()
     y1 = predict(DISPLACEMENT_GBW, dict(BW, n=1.0), rec)
     y0 = predict(DISPLACEMENT, BW, rec)
-    # the same equations, rounded differently (x/U*U, exp(0 log|s|) = 1): ~ulp level
-    np.testing.assert_allclose(y1, y0, rtol=0, atol=1e-12)
+    # the same equations, rounded differently (x/U*U, exp(0 log|s|) = 1): rounding of 5000
+    # rk4 steps (rounding.rounding_atol)
+    np.testing.assert_allclose(y1, y0, rtol=0, atol=rounding_atol(y0, steps=y0.size - 1, stages=4))
     phys = gbw_physical(dict(BW, n=1.0))
     assert phys["B"] == pytest.approx(BW["B"]) and phys["Gamma"] == pytest.approx(
         BW["g"] / phys["A"]
@@ -257,21 +259,41 @@ def test_prandtl_ishlinskii_against_exact_plays_and_lag():
 
 def test_gbw_parameter_recovery():
     """Noise-free synthetic record of the generalized model (n = 1.6): the fit from a generic
-    guess (n = 1, the classical start) recovers n and the loop parameters. With the default
-    four starts: from the guess alone Levenberg-Marquardt can settle in a local minimum (n =
-    0.27, NRMSE 1.1e-2, measured in float64 on a CPU without AVX-512, whose rounding differs;
-    the same start reached the truth on an AVX-512 machine)."""
+    guess (n = 1, the classical start) recovers n, the loop parameters and the physical
+    parameters of the generalized Bouc-Wen law (A, d_p, B_n, Gamma_n, computed here from the
+    true loop parameters independently of ``gbw_physical``).
+
+    The fit runs as the CLI does, Adam's warm start then Levenberg-Marquardt from the default four
+    starts, and keeps the best. Without the warm start, LM from the guess ends in a local
+    minimum (n = 0.25-0.29, NRMSE 1e-2) or at the truth depending on the last bits of the
+    rounding (the CPU's vector width, XLA's kernels), and the random starts of spread 0.3 land
+    in the same minima; the warm start carries each of the four starts into the truth's basin,
+    so no single start decides the result.
+
+    Thresholds: at the truth the output error is the rounding of 1500 RK4 steps (<= 1500 x 4
+    stages x ~2 ulp ~ 1e-12 of the output), the parameter errors that times the condition
+    number of the relatively scaled Jacobian (~1.4e3): ~1e-9. Every local minimum seen has
+    NRMSE >= 1e-2 and errors of >= 50 % in n, B, g. NRMSE 1e-7 and 1e-4 relative (1e-3 for
+    B_n, Gamma_n, which carry |ln(A U)| ~ 2.6 times the error of n plus those of a and A) lie
+    >= 1e4 from both."""
     dt = 1e-3
     t = np.arange(0.0, 1.5, dt)
     u = 120 * np.sin(2 * OMEGA * t) * np.minimum(t / 0.25, 1.0)
     true = dict(BW, n=1.6, rho0=0.0, q0=0.0)
     y = predict(DISPLACEMENT_GBW, true, Record(t, u))
     specs = dict(k=ParamSpec("k", 0.1, scale=0.1), n=ParamSpec("n", 1.0, 0.25, 4.0))
-    opts = FitOptions(warm_start_steps=0, max_iterations=60, starts=4, progress=False)
+    opts = FitOptions(warm_start_steps=200, max_iterations=60, starts=4, progress=False)
     res = fit(DISPLACEMENT_GBW, [Record(t, u, y)], specs, opts)
-    assert res.nrmse < 1e-7
+    assert res.converged and res.nrmse < 1e-7
     for name in ("n", "alpha2", "k", "a", "g", "B", "offset"):
         assert res.params[name] == pytest.approx(true[name], rel=1e-4, abs=1e-9), name
+    n, A = true["n"], true["a"] / true["B"]  # A > 0 here
+    scale = A**n * U_REF ** (n - 1)  # h = A U s: |h|^(n-1) h = A^n U^n s|s|^(n-1)
+    want = dict(A=A, d_p=true["k"] + A, B=true["a"] / scale, Gamma=true["g"] / scale, n=n)
+    got = gbw_physical(res.params)
+    for name, value in want.items():
+        rel = 1e-3 if name in ("B", "Gamma") else 1e-4
+        assert got[name] == pytest.approx(value, rel=rel), name
 
 
 # --------------------------------------------------------------------------------------------
@@ -285,10 +307,11 @@ def paper():
 
 @pytest.mark.parametrize("mode", ["paper", "sampled"])
 def test_generalized_plant_defaults_are_classical(paper, mode):
-    """At n = 1, d2 = 0 the generalized plant is the classical one: every signal to 1e-14
-    relative. (Bitwise under XLA:CPU's per-thunk runtime; with the small-loop kernels that the
-    tests run, ``xla_flags``, the two programs are compiled into differently contracted
-    kernels and differ by up to 4.4e-15 relative, measured.)"""
+    """At n = 1, d2 = 0 the generalized plant is the classical one: every signal to the
+    rounding of two differently compiled programs (``rounding.rounding_atol``: bitwise equal
+    under XLA:CPU's per-thunk runtime, not with the small-loop kernels that the tests run,
+    ``xla_flags``, whose two kernels are contracted differently). An n or d2 off by 1e-9
+    exceeds it."""
     s = paper.settings.replace(t_end=0.5)
     if mode == "sampled":
         s = s.replace(mode="sampled", method="rk4")
@@ -298,8 +321,9 @@ def test_generalized_plant_defaults_are_classical(paper, mode):
                GeneralizedPlantParams.create(n=1.0, d2=0.0, **p.plant.as_dict())):  # fmt: skip
         traj = simulate(dataclasses.replace(p, plant=gp), paper.scenario, s)
         for k in ref.signals:
-            np.testing.assert_allclose(np.asarray(traj[k]), np.asarray(ref[k]), rtol=1e-14,
-                                       atol=0, err_msg=k)  # fmt: skip
+            want = np.asarray(ref[k])
+            np.testing.assert_allclose(np.asarray(traj[k]), want, rtol=0,
+                                       atol=rounding_atol(want, s), err_msg=k)  # fmt: skip
 
 
 def test_generalized_force_model_against_actuator_and_object():

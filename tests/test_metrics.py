@@ -49,8 +49,9 @@ def test_metrics_equal_numpy(l, after, u_limit, with_extra):
     m = trajectory_metrics(Trajectory(s, jnp.asarray(-1)), l, after=after, u_limit=u_limit)
     want = _numpy_metrics(s, l, after, u_limit)
     assert set(want) | {"finite"} == set(m)
-    for k, w in want.items():
-        np.testing.assert_allclose(float(m[k]), float(w), rtol=1e-13, atol=0, err_msg=k)
+    for k, w in want.items():  # sums of n >= 0 terms: (n + 3) ulps each side; max, min exact
+        rtol = 2 * (s["t"].size + 3) * np.finfo(float).eps
+        np.testing.assert_allclose(float(m[k]), float(w), rtol=rtol, atol=0, err_msg=k)
     assert bool(m["finite"])
     assert bool(m["barrier_held"]) == (l > 0.6)  # |e| peaks near 0.55
 
@@ -64,8 +65,10 @@ def test_metrics_under_vmap_equal_a_loop_and_record_divergence():
     )
     for i, s in enumerate(sigs):
         want = trajectory_metrics(Trajectory(s, bad[i]), 0.3, u_limit=2.0)
-        for k in want:
-            np.testing.assert_array_equal(np.asarray(got[k])[i], np.asarray(want[k]), err_msg=k)
+        for k in want:  # a batched reduction may sum in another order: 2 (n + 3) ulps, as above
+            rtol = 2 * (s["t"].size + 3) * np.finfo(float).eps
+            np.testing.assert_allclose(np.asarray(got[k])[i], np.asarray(want[k]), rtol=rtol,
+                                       atol=0, err_msg=k)  # fmt: skip
     np.testing.assert_array_equal(np.asarray(got["finite"]), [True, False, True])
 
 
@@ -103,7 +106,11 @@ def test_metric_derivatives_equal_the_plain_reductions(mode):
     got = jac(fused, argnums=(0, 2))(z, 0.3, 2.0)
     want = jac(plain, argnums=(0, 2))(z, 0.3, 2.0)
     for g, w in zip(jax.tree.leaves(got), jax.tree.leaves(want), strict=True):
-        np.testing.assert_allclose(np.asarray(g), np.asarray(w), rtol=1e-12, atol=1e-15)
+        # each entry a few operations on terms up to the largest entry (cancellation where e
+        # crosses 0), or (d/du_limit) a sum of n terms of one sign: 2 (n + 3) ulps of that
+        w = np.asarray(w)
+        tol = 2 * (s["t"].size + 3) * np.finfo(float).eps
+        np.testing.assert_allclose(np.asarray(g), w, rtol=tol, atol=tol * np.max(np.abs(w)))
     assert np.any(np.asarray(got[0]["e"]) != 0) and np.any(np.asarray(got[1]) != 0)
 
 

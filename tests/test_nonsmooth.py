@@ -48,7 +48,8 @@ def test_saturation_values_match_spec():
     c = np.pi / (2 * (M - L))
     a = np.abs(np.asarray(s))
     expected = np.where(a <= L, s, np.sign(s) * (L + np.tanh(c * (a - L)) / c))
-    np.testing.assert_allclose(sig, expected, rtol=1e-15, atol=1e-15)
+    # |sigma| <= M ~ 7: tanh (<= 2 ulps in XLA and NumPy) and 4 roundings each side, 16 ulps
+    np.testing.assert_allclose(sig, expected, rtol=0, atol=16 * np.finfo(float).eps * M)
     # odd, non-decreasing, bounded by L + 2 (M - L)/pi < M
     np.testing.assert_allclose(saturation(-s, L, M), -sig, atol=0)
     assert np.all(np.diff(np.asarray(sig)) >= 0)
@@ -145,7 +146,8 @@ def test_sign_gradient_finite(s, eps):
         assert float(sign(s, eps)) == float(np.sign(s))
         assert g[0] == 0.0 and g[1] == 0.0  # exact sign: zero derivative, no NaN from s/eps
     else:
-        np.testing.assert_allclose(sign(s, eps), np.tanh(s / eps), rtol=1e-15)
+        # a quotient and tanh (<= 2 ulps) each side
+        np.testing.assert_allclose(sign(s, eps), np.tanh(s / eps), rtol=8 * np.finfo(float).eps)
         np.testing.assert_allclose(g[0], (1 - np.tanh(s / eps) ** 2) / eps, rtol=1e-12)
 
 

@@ -46,7 +46,8 @@ def _lam(g):
 
 def test_nominal_gains_match_spec():
     g = ObserverGains.create()
-    np.testing.assert_allclose(float(g.k_o), 200 / 2 - 8.8**3 / (2 * 10.2), rtol=1e-15)
+    # <= 4 roundings on each side, cancellation 100 - 38 (x1.6): 16 ulps
+    np.testing.assert_allclose(float(g.k_o), 200 / 2 - 8.8**3 / (2 * 10.2), rtol=16 * EPS)
     np.testing.assert_allclose(float(g.k_o), 66.594510, atol=5e-7)  # SPEC prints 8 digits
     np.testing.assert_allclose(observer_gain(g), [26.4, 22.776471, 200.0], atol=5e-7)
     S = np.asarray(solve_S(g))
@@ -95,7 +96,8 @@ def test_lyapunov_gain_is_differentiable_and_agrees():
     f_lyap = lambda th: observer_gain(ObserverGains.create(th, 10.2, 66.0), "lyapunov")  # noqa: E731
     J_closed = jax.jacfwd(f_closed)(8.8)
     J_lyap = jax.jacrev(f_lyap)(8.8)
-    np.testing.assert_allclose(J_closed, [3.0, 6 * 8.8 / 10.2, 3 * 8.8**2 / 10.2], rtol=1e-14)
+    # each entry <= 4 roundings on either side: 16 ulps
+    np.testing.assert_allclose(J_closed, [3.0, 6 * 8.8 / 10.2, 3 * 8.8**2 / 10.2], rtol=16 * EPS)
     # implicit differentiation through two solves: cond(S)^2 eps at worst; cond ~ 4e4 here
     np.testing.assert_allclose(J_lyap, J_closed, rtol=1e-6)
 
@@ -172,7 +174,8 @@ def test_force_coefficients_set_1_match_spec():
     # SPEC §1 prints six decimals: half a unit of the last digit
     np.testing.assert_allclose(got, [1.035957, 0.828055, 0.221524, 0.768640, 0.205629], atol=5e-7)
     # the identity a2 a5 = a3 a4 (SPEC §7) holds exactly for any physical parameters
-    np.testing.assert_allclose(got[1] * got[4], got[2] * got[3], rtol=1e-14)
+    # up to the rounding of 2 + 2 quotients and products on each side: 16 ulps
+    np.testing.assert_allclose(got[1] * got[4], got[2] * got[3], rtol=16 * EPS)
 
 
 def test_force_coefficients_float32_in_float32_out():

@@ -11,6 +11,7 @@ import math
 
 import numpy as np
 import pytest
+from rounding import rounding_atol
 
 from piezojax import (
     LoopParams,
@@ -147,9 +148,10 @@ def references(nominal):
 
 def test_independent_paper_loop_agrees_with_paper_mode(nominal, references):
     _, S = nominal
-    # the same arithmetic, in Python floats and in XLA: roundoff ~1e-16 per operation,
-    # propagated by a stable loop over 1e4 steps (measured 9e-16); bound 1e-12
-    np.testing.assert_allclose(references["published"], S["f"], rtol=0, atol=1e-12)
+    # the same arithmetic, in Python floats and in XLA: rounding of 1e4 dopri5 steps
+    # (rounding.rounding_atol)
+    np.testing.assert_allclose(references["published"], S["f"], rtol=0,
+                               atol=rounding_atol(S["f"], SimSettings()))  # fmt: skip
 
 
 def test_voltage_wiring_does_not_match_fig2(nominal, references, shared_data):
@@ -180,5 +182,8 @@ def test_voltage_wiring_setting_agrees_with_independent_loop(nominal, references
     params, _ = nominal
     sc = Scenario.create(Squdel.create(), PaperDisturbance.create(1.0))
     traj = simulate(params, sc, SimSettings(wiring="voltage"))
-    # same arithmetic as the "published" comparison above: roundoff only
-    np.testing.assert_allclose(references["voltage"], np.asarray(traj["f"]), rtol=0, atol=1e-12)
+    # same arithmetic as the "published" comparison above: rounding only
+    f = np.asarray(traj["f"])
+    np.testing.assert_allclose(
+        references["voltage"], f, rtol=0, atol=rounding_atol(f, SimSettings())
+    )

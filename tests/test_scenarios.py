@@ -28,6 +28,7 @@ from piezojax.scenarios import (
 from piezojax.signals import PaperDisturbance
 
 PAPER = pathlib.Path(__file__).resolve().parents[1] / "configs" / "paper.toml"
+EPS = np.finfo(np.float64).eps
 
 
 @pytest.fixture(scope="module")
@@ -42,8 +43,10 @@ def test_composite_paper_equals_the_letters_disturbance():
         a = CompositeDisturbance.paper(G).value(t)
         b = PaperDisturbance.create(G).value(t)
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+        # -2 G sin t, its two roundings ordered otherwise: <= 2 ulps of 2 G
         np.testing.assert_allclose(CompositeDisturbance.paper(G).rate(t),
-                                   PaperDisturbance.create(G).rate(t), rtol=0, atol=1e-15)  # fmt: skip
+                                   PaperDisturbance.create(G).rate(t), rtol=0,
+                                   atol=2 * EPS * 2 * G)  # fmt: skip
 
 
 @pytest.mark.parametrize("kind", ["mixed"])
@@ -55,10 +58,14 @@ def test_draw_is_reproducible_and_batch_equals_loop(base, kind):
     draw_one = jax.jit(draw, static_argnames=("dist", "t_end"))
     for i in range(5):
         one = draw_one(scenario_key(7, i), dist, params, scenario, 10.0)
+        # the same random bits, batched or not: a draw is a few elementwise operations on them
+        # (a + (b - a) u, a normal's inverse erf) that XLA may contract into FMAs in one
+        # program and not the other: <= 1 ulp each, 8 ulps; the disturbance's cos on top
         for a, b in zip(jax.tree.leaves(one), jax.tree.leaves(index_draw(batch, i)), strict=True):
-            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
-        np.testing.assert_array_equal(one.scenario.disturbance.value(t),
-                                      index_draw(batch, i).scenario.disturbance.value(t))  # fmt: skip
+            np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=8 * EPS, atol=0)
+        a = np.asarray(one.scenario.disturbance.value(t))
+        b = np.asarray(index_draw(batch, i).scenario.disturbance.value(t))
+        np.testing.assert_allclose(a, b, rtol=0, atol=16 * EPS * np.max(np.abs(b)))
     other = draw_batch(8, jnp.arange(5), dist, params, scenario, 10.0)
     assert not np.allclose(other.params.plant.k_ob, batch.params.plant.k_ob)
 
@@ -73,14 +80,15 @@ def test_paper_family_ranges(base):
     s0, w = np.asarray(dist.pulse_start[:, 0]), np.asarray(dist.pulse_width[:, 0])
     assert s0.min() >= 2.0 and s0.max() <= 8.0
     assert w.min() >= 0.2 and w.max() <= 1.5
-    np.testing.assert_allclose(dist.pulse_start[:, 1], s0 + w, rtol=1e-15)
+    np.testing.assert_allclose(dist.pulse_start[:, 1], s0 + w, rtol=EPS)  # one addition each
     # each drawn signal is G [2 cos t + 1 + 2 Pi - 2 Pi] with its own timing
     i = 3
     t = jnp.linspace(0, 10, 1001)
     one = index_draw(d, i).scenario.disturbance
     ref = g[i] * (2 * np.cos(t) + 1 + 2 * ((t >= s0[i]) & (t < s0[i] + w[i]))
                   - 2 * ((t >= s0[i] + w[i]) & (t < s0[i] + 2 * w[i])))  # fmt: skip
-    np.testing.assert_allclose(one.value(t), ref, rtol=1e-12, atol=1e-12)
+    # terms up to 5 G: XLA's and NumPy's cos (<= 2 ulps each), <= 4 roundings each side
+    np.testing.assert_allclose(one.value(t), ref, rtol=0, atol=16 * EPS * 5 * g[i])
 
 
 @pytest.fixture(scope="module")

@@ -9,6 +9,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from rounding import DERIVATIVE_ULPS, derivative_atol, rounding_atol
 
 from piezojax import (
     ControllerGains,
@@ -239,8 +240,8 @@ def test_closed_loop_gradient_equals_the_reverse_pass():
     grad_rev = jax.jit(jax.grad(lambda x: _ise(x, rev)))
     g_fwd = jax.jit(jax.grad(lambda x: _ise(x, st)))(x0)
     g_rev = grad_rev(x0)
-    # the same derivative of the same operations in another order: roundoff (measured ~1e-15)
-    np.testing.assert_allclose(g_fwd, g_rev, rtol=1e-11, atol=0)
+    # the same derivative of the same operations in another order: rounding.derivative_atol
+    np.testing.assert_allclose(g_fwd, g_rev, rtol=0, atol=derivative_atol(g_rev, st))
     h = 1e-6 * np.abs(np.asarray(x0))
     fd = [(_ise(x0.at[i].add(h[i]), rev) - _ise(x0.at[i].add(-h[i]), rev)) / (2 * h[i])
           for i in range(2)]  # fmt: skip
@@ -248,7 +249,7 @@ def test_closed_loop_gradient_equals_the_reverse_pass():
     xs = x0 * jnp.linspace(0.9, 1.1, 3)[:, None]
     batched = jax.jit(jax.vmap(jax.grad(lambda x: _ise(x, st))))(xs)
     loop = np.stack([grad_rev(x) for x in xs])
-    np.testing.assert_allclose(batched, loop, rtol=1e-11)
+    np.testing.assert_allclose(batched, loop, rtol=0, atol=derivative_atol(loop, st))
 
 
 def test_closed_loop_forward_sensitivities_in_chunks(monkeypatch):
@@ -261,7 +262,7 @@ def test_closed_loop_forward_sensitivities_in_chunks(monkeypatch):
     got = jax.jit(jax.grad(lambda xs: jnp.sum(jax.vmap(lambda x: _ise(x, st))(xs))))(xs)
     assert calls == [2]
     want = jax.jit(jax.vmap(jax.grad(lambda x: _ise(x, st.replace(**REVERSE)))))(xs)
-    np.testing.assert_allclose(got, want, rtol=1e-11)
+    np.testing.assert_allclose(got, want, rtol=0, atol=derivative_atol(want, st))
 
 
 @pytest.mark.slow  # two compiled Hessians of the loop; the toy's Hessian is in the default suite
@@ -270,11 +271,11 @@ def test_closed_loop_hessian_equals_the_reverse_pass():
     sensitivities) equals the reverse pass's."""
     x0 = jnp.asarray([120.0, 100.0])
     short = SimSettings(t_end=0.2)
-    np.testing.assert_allclose(
-        jax.jit(jax.hessian(lambda x: _ise(x, short)))(x0),
-        jax.jit(jax.hessian(lambda x: _ise(x, short.replace(**REVERSE))))(x0),
-        rtol=1e-10,
-    )
+    want = jax.jit(jax.hessian(lambda x: _ise(x, short.replace(**REVERSE))))(x0)
+    # second order: the tangent of a tangent, again ~3x the operations (rounding.py)
+    tol = rounding_atol(want, short, ulps=4 * DERIVATIVE_ULPS)
+    np.testing.assert_allclose(jax.jit(jax.hessian(lambda x: _ise(x, short)))(x0), want, rtol=0,
+                               atol=tol)  # fmt: skip
 
 
 def test_closed_loop_gradient_wrt_every_parameter():
@@ -295,7 +296,7 @@ def test_closed_loop_gradient_wrt_every_parameter():
     got, want = grad(params, st), grad(params, st.replace(**REVERSE))
     nonzero = 0
     for g, w in zip(jax.tree.leaves(got), jax.tree.leaves(want), strict=True):
-        np.testing.assert_allclose(g, w, rtol=1e-10, atol=1e-14 * np.max(np.abs(w), initial=1))
+        np.testing.assert_allclose(g, w, rtol=0, atol=derivative_atol(w, st))
         nonzero += int(np.any(np.asarray(w) != 0))
     assert nonzero >= 20
 
@@ -321,7 +322,7 @@ def test_closed_loop_gradient_with_batched_gains():
 
     want = jax.grad(loss)(ks, st.replace(**REVERSE))
     assert np.all(np.asarray(want) != 0)
-    np.testing.assert_allclose(jax.grad(loss)(ks, st), want, rtol=1e-11)
+    np.testing.assert_allclose(jax.grad(loss)(ks, st), want, rtol=0, atol=derivative_atol(want, st))
 
 
 def test_pack_model_packs_the_perturbed_constants():
@@ -371,7 +372,7 @@ def test_closed_loop_reverse_pass_with_batched_and_shared_parameters():
     got = grad(plants, base, st.replace(**REVERSE))
     nonzero = 0
     for g, w in zip(jax.tree.leaves(got), jax.tree.leaves(want), strict=True):
-        np.testing.assert_allclose(g, w, rtol=1e-10, atol=1e-14 * np.max(np.abs(w), initial=1))
+        np.testing.assert_allclose(g, w, rtol=0, atol=derivative_atol(w, st))
         nonzero += int(np.any(np.asarray(w) != 0))
     assert nonzero >= 20
 
@@ -394,7 +395,7 @@ def test_closed_loop_gradient_of_every_saved_signal_with_noise():
     grad = jax.jit(jax.grad(loss), static_argnums=2)
     want = grad(k1, noise, st.replace(**REVERSE))
     assert want != 0
-    np.testing.assert_allclose(grad(k1, noise, st), want, rtol=1e-10)
+    np.testing.assert_allclose(grad(k1, noise, st), want, rtol=0, atol=derivative_atol(want, st))
 
 
 def test_forward_sensitivity_settings_must_be_counts():

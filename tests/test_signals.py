@@ -7,6 +7,8 @@ import pytest
 
 from piezojax import Constant, PaperDisturbance, SignalSum, Squdel, Step, SumOfSines
 
+EPS = np.finfo(np.float64).eps
+
 # Times away from the disturbance's jumps at 5.5, 6.5, 7.5 s (|t - jump| >= 0.05 s).
 T = jnp.concatenate([jnp.linspace(0.0, 5.45, 300), jnp.linspace(5.55, 6.45, 40),
                      jnp.linspace(6.55, 7.45, 40), jnp.linspace(7.55, 12.0, 200)])  # fmt: skip
@@ -43,8 +45,9 @@ def test_rate_equals_central_difference_of_value(name):
 def test_squdel_values():
     r = Squdel.create()
     assert float(r.value(0.0)) == 2.0  # f^d(0) = 2 (SPEC §4)
-    np.testing.assert_allclose(r.value(np.pi), 0.0, atol=1e-15)
-    np.testing.assert_allclose(r.value(np.pi / 2), 1.0, atol=1e-15)
+    # terms of size 1: sin, cos (<= 2 ulps) and ~4 roundings: 8 ulps of 1
+    np.testing.assert_allclose(r.value(np.pi), 0.0, atol=8 * EPS)
+    np.testing.assert_allclose(r.value(np.pi / 2), 1.0, atol=8 * EPS)
     assert float(r.rate(0.0)) == 0.0
     # plateau at 2 and 0 as kappa -> 0: at t = 1 (away from the fronts at pi/2) within ~kappa^2
     np.testing.assert_allclose(r.value(1.0), 1 + 1 / np.sqrt(1 + (0.09 * np.tan(1.0)) ** 2))
@@ -59,10 +62,13 @@ def test_paper_disturbance_levels(G):
     # +2G on [5.5, 6.5), -2G on [6.5, 7.5), nothing elsewhere (the unit rectangle is [-1/2, 1/2))
     cases = [(0.0, 0), (5.4999, 0), (5.5, 2), (6.0, 2), (6.4999, 2), (6.5, -2), (7.0, -2),
              (7.4999, -2), (7.5, 0), (9.0, 0)]  # fmt: skip
+    # terms up to 5 G (2 G |cos| + G + 2 G): XLA's and NumPy's cos (<= 2 ulps each) and
+    # <= 4 roundings each side: 16 ulps of 5 G
     for t, level in cases:
-        np.testing.assert_allclose(d.value(t), base(t) + level * G, rtol=1e-14, err_msg=f"t={t}")
-    # the rate does not feed the jumps forward
-    np.testing.assert_allclose(d.rate(6.5), -2 * G * np.sin(6.5), rtol=1e-14)
+        np.testing.assert_allclose(d.value(t), base(t) + level * G, rtol=0, atol=16 * EPS * 5 * G,
+                                   err_msg=f"t={t}")  # fmt: skip
+    # the rate does not feed the jumps forward (sin <= 2 ulps, 2 roundings, each side)
+    np.testing.assert_allclose(d.rate(6.5), -2 * G * np.sin(6.5), rtol=8 * EPS)
 
 
 def test_step_and_constant():
@@ -88,7 +94,9 @@ def test_signals_keep_grid_shape_and_vmap_over_parameters():
     batch = jax.vmap(PaperDisturbance)(gains)
     vals = jax.vmap(lambda d: d.value(t))(batch)
     for i, G in enumerate(gains):
-        np.testing.assert_allclose(vals[i], PaperDisturbance.create(G).value(t), rtol=1e-15)
+        # batched or not: vectorised or scalar cos (<= 2 ulps each) of terms up to 3 G
+        want = PaperDisturbance.create(G).value(t)
+        np.testing.assert_allclose(vals[i], want, rtol=0, atol=8 * EPS * 3 * float(G))
 
 
 def test_signals_differentiable_in_their_parameters():
