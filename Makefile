@@ -3,13 +3,12 @@ PYTHON ?= python3
 VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
-# pytest-xdist workers: most of a test's time is one thread running small XLA loops, so two
-# processes on two cores take about 0.6 of the serial time (8.2 against 13.3 min, 2026-12-18);
-# work stealing evens out the last minutes (8.5 against 9.4 min back to back)
+# pytest-xdist workers: most of a test's time is one thread running small XLA loops, so one
+# process per core beats one process; work stealing evens out the last minutes (docs/testing.md)
 TEST_WORKERS ?= auto
 XDIST := -n $(TEST_WORKERS) --dist worksteal
 
-.PHONY: demo test test-slow test-oldest lint bench clean
+.PHONY: demo test test-slow test-oldest lint docs bench clean
 
 # The oldest versions that pyproject.toml admits: every dependency (and the build backend) pinned
 # to its lower bound (tools/oldest_constraints.py), in a venv of its own; test-oldest runs the
@@ -21,13 +20,13 @@ STAMP_OLDEST := $(VENV_OLDEST)/.installed
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --quiet -e ".[test]"
+	$(PY) -m pip install --quiet -e ".[test,docs]"
 	touch $(STAMP)
 
 demo: $(STAMP)
 	$(PY) experiments/reproduce_paper.py --out results/paper --force
 
-test: $(STAMP) lint
+test: $(STAMP) lint docs
 	$(PY) -m pytest -q $(XDIST)
 
 test-slow: $(STAMP)
@@ -49,11 +48,14 @@ test-oldest: $(STAMP_OLDEST)
 	$(PY_OLDEST) -m pytest -q $(XDIST)
 
 lint: $(STAMP)
-	$(VENV)/bin/ruff check piezojax tests experiments
-	$(VENV)/bin/ruff format --check piezojax tests experiments
+	$(VENV)/bin/ruff check piezojax tests experiments tools
+	$(VENV)/bin/ruff format --check piezojax tests experiments tools
+
+docs: $(STAMP)
+	$(VENV)/bin/mkdocs build --strict --quiet --site-dir site
 
 bench: $(STAMP)
 	$(PY) experiments/bench_simulate.py --out results/bench
 
 clean:
-	rm -rf $(VENV) results .pytest_cache
+	rm -rf $(VENV) $(VENV_OLDEST) results site .pytest_cache
