@@ -4,8 +4,6 @@ what to try, not ``SVD did not converge``; spreadsheet CSV files (BOM, CRLF) are
 column names and undecodable files are refused with the file named; the Prandtl-Ishlinskii fit's
 physical parameters (lists) are printed."""
 
-import contextlib
-import io
 import json
 import math
 import pathlib
@@ -14,8 +12,9 @@ import re
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from test_cli import run
+from test_identify import GAUGED
 
-from piezojax import cli
 from piezojax.id_models import DISPLACEMENT, FORCE
 from piezojax.identify import FitError, FitOptions, Model, ParamSpec, Record, fit, predict
 from piezojax.records import load_record
@@ -26,13 +25,6 @@ FORCE_TRUTH = dict(a1=1.036, a2=0.828, a3=0.2215, Ahat=0.0836, B=0.406, Gammahat
 QUICK = FitOptions(progress=False, warm_start_steps=0, starts=1, max_iterations=40)
 HEADER = ["time_s", "voltage_V", "force_mN"]
 UNITS = dict(time="s", input="V", output="mN")
-
-
-def run(*argv):
-    out, err = io.StringIO(), io.StringIO()
-    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
-        rc = cli.main([str(a) for a in argv])
-    return rc, out.getvalue(), err.getvalue()
 
 
 def errors(err):
@@ -150,15 +142,7 @@ def test_a_nonfinite_jacobian_at_the_optimum_is_not_convergence():
 def test_a_rank_deficient_fit_still_converges():
     """Decision: infinite error bars of a gauge left free are a verdict on the minimum (warned,
     near_null), not a failure to reach it."""
-    gauged = Model(
-        name="gauged", param_names=("a", "b", "x0"), initial_names=("x0",), state_names=("x",),
-        vector_field=lambda p, x, w: (-(p["a"] * p["b"]) * x[0] + w[0],),
-        initial_state=lambda p: (p["x0"],), output=lambda p, x: x[0], input_name="u",
-        output_name="y", input_unit="V", output_unit="V", input_sampling="linear",
-        defaults=(ParamSpec("a", 1.5, 0.0, math.inf), ParamSpec("b", 1.0, 0.0, math.inf),
-                  ParamSpec("x0", 0.0, fixed=True)),
-        gauge="none: a and b enter only as a*b",
-    )  # fmt: skip
+    gauged = GAUGED  # a and b enter only as a*b
     t = np.arange(0, 5.0, 1e-2)
     u = np.sin(3 * t) + np.sin(0.7 * t)
     y = predict(gauged, dict(a=2.0, b=1.0, x0=0.0), Record(t, u))
