@@ -44,6 +44,7 @@ from .io import (
     OutputExistsError,
     closing,
     discard_all,
+    remove_recreated,
     write_bytes,
     write_csv,
     write_json,
@@ -300,7 +301,7 @@ def _run(args: argparse.Namespace) -> int:
         discard_all()
 
 
-def _interrupted() -> None:
+def _interrupted(worker: threading.Thread) -> None:
     """Ctrl-C: discard the staged outputs, print one line and end the process with 130 at once.
 
     The process ends with ``os._exit``: the worker thread may be inside XLA (compiling or
@@ -309,6 +310,10 @@ def _interrupted() -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     try:
         discard_all(closing=True)
+        # a write already past its checks may still make the directory again: give the worker
+        # a moment to fail on the missing directory, then remove what it made
+        worker.join(0.2)
+        remove_recreated()
         for stream in (sys.stdout, sys.stderr):
             with contextlib.suppress(Exception):
                 stream.flush()
@@ -349,7 +354,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         while worker.is_alive():
             worker.join(0.05)
     except KeyboardInterrupt:
-        _interrupted()
+        _interrupted(worker)
     if failure:
         raise failure[0]
     return result[0]

@@ -162,6 +162,7 @@ def check_output_target(
 _LOCK = threading.RLock()
 _OPEN: set[OutputDir] = set()
 _CLOSING = threading.Event()
+_DISCARDED: list[pathlib.Path] = []
 
 
 class OutputDir:
@@ -246,12 +247,22 @@ class OutputDir:
             if self not in _OPEN:
                 return
             _OPEN.discard(self)
+            _DISCARDED.append(self.path)
             trash = self.path.with_name(self.path.name + ".discarded")
             try:
                 os.rename(self.path, trash)
             except OSError:
                 trash = self.path
             shutil.rmtree(trash, ignore_errors=True)
+
+
+def remove_recreated() -> None:
+    """Delete a discarded staging directory that a writer still running made again (its
+    ``mkdtemp`` name is this process's own, so nothing else can be there)."""
+    with _LOCK:
+        for path in _DISCARDED:
+            if path.exists():
+                shutil.rmtree(path, ignore_errors=True)
 
 
 def closing() -> bool:
