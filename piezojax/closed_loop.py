@@ -156,17 +156,13 @@ class SimSettings:
     def sensitivity_limits(self) -> tuple[int, int]:
         """(``forward_sensitivity_max``, ``forward_sensitivity_width``) in effect: each as set,
         or where ``None`` the mode's default, (4, 128) in the paper mode and (0, 0), the reverse
-        pass, in the sampled mode. Measured there (2026-12-18, alternating runs, gradient /
-        forward at 10 s): the plant's 9 parameters at batch 1 8.7 by forward sensitivities
-        against the reverse pass's 3.3, θ at batch 64 4.2 against 2.4, the tuning step (rk4,
-        online metrics, 9 gains, batch 8) 5.4 against 2.7-3.0. With XLA:CPU's small-loop
-        kernels on (``xla_flags.small_loops_active``) the paper mode's width is 8 instead: the
-        loop of one scenario is then one kernel, where a tangent costs its arithmetic, and the
-        reverse pass is cheaper beyond about 8 scalars (2026-12-18, batch 1, gradient /
-        forward: the plant's 9 parameters 3.05 by forward sensitivities against 2.32, every
-        parameter 5.8 against 2.8, the 7 tuning gains 2.6 against 2.8; batch 8, those 7: 6.0
-        against 3.8). Read when the loop is differentiated, so that ``replace(mode=...)`` gets
-        the new mode's defaults."""
+        pass, in the sampled mode, where forward sensitivities measured slower in every
+        benchmarked case. With XLA:CPU's small-loop kernels on
+        (``xla_flags.small_loops_active``) the paper mode's width is 8 instead: the loop of one
+        scenario is then one kernel, where a tangent costs its arithmetic, and the reverse pass
+        is cheaper beyond about 8 scalars (docs/performance.md; the tables are in
+        benchmarks/RESULTS.md). Read when the loop is differentiated, so that
+        ``replace(mode=...)`` gets the new mode's defaults."""
         paper = self.mode == "paper"
         wide = 8 if xla_flags.small_loops_active() else 128
         m, w = self.forward_sensitivity_max, self.forward_sensitivity_width
@@ -581,11 +577,9 @@ def _sampled_step(m: LoopModel, carry: LoopCarry, w: dict, noise, settings: SimS
     )
 
     # Each stage's state and derivative pass a barrier in the differentiated programs only
-    # (_materialize). Measured (2026-12-18, dopri5, value_and_grad of the ISE, 10 s, alternating
-    # runs): reverse pass w.r.t. four gains at batch 64 3.6-3.7 -> 2.0-2.1 forward passes, the
-    # plant's 9 parameters at batch 1 4.2-4.6 -> 3.7-4.0, the tuning step (rk4, online
-    # metrics, batch 8) 3.0 -> 2.7-2.9. The derivatives' barrier in the plain simulation too
-    # made batch 1024 18 % faster but batch 1 1.5-3x slower, so it has none.
+    # (_materialize): it made every benchmarked reverse pass of the sampled mode cheaper. The
+    # plain simulation has none: there it sped up large batches but slowed batch 1
+    # (docs/performance.md, benchmarks/RESULTS.md).
     pred = carry.n >= 0
 
     def field(zs, wi):

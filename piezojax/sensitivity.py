@@ -116,9 +116,8 @@ def _in_chunks(closed, args, chunk: int) -> list:
     the members run as a ``lax.map`` over chunks of at most ``chunk`` (each a ``vmap``).
 
     The forward sensitivities' per-step working set is (values) x (batch); at batch 1024 it
-    outgrows the cache and the pass costs twice what four chunks of 256 do (the gradient of
-    bench_simulate's ISE w.r.t. (k1, k2), 10 s, 2026-12-18: 6.7 forward passes unchunked,
-    3.1-3.4 in chunks of 128-512). A ``custom_vmap`` gets to split the batch because the rule
+    outgrows the cache and the pass costs about twice what chunks of 128-512 do
+    (benchmarks/RESULTS.md). A ``custom_vmap`` gets to split the batch because the rule
     runs inside the enclosing ``vmap``; only the innermost is chunked. An output that no batched
     input reaches is returned unbatched."""
     fun = jaxpr_as_fun(closed)
