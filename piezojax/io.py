@@ -29,6 +29,9 @@ os.umask(_UMASK)
 #: The file that marks a directory as written by piezojax (``--force`` replaces only those).
 MARKER = ".piezojax-output"
 
+#: What the marker file says (followed by the command and version, where known).
+MARKER_TEXT = "This directory was written by piezojax; `--force` may replace it.\n"
+
 #: Suffix of the hidden staging directories (``.NAME.XXXX.partial``) beside an output directory.
 STAGING_SUFFIX = ".partial"
 
@@ -200,9 +203,7 @@ class OutputDir:
             ) from None
         self.path = pathlib.Path(staging)
         os.chmod(self.path, 0o777 & ~_UMASK)  # mkdtemp makes 0700; give the usual permissions
-        (self.path / MARKER).write_text(
-            "This directory was written by piezojax; `--force` may replace it.\n" + note
-        )
+        (self.path / MARKER).write_text(MARKER_TEXT + note)
         with _LOCK:
             _OPEN.add(self)
 
@@ -293,7 +294,5 @@ def prepare_output_dir(
     if target.exists() and any(target.iterdir()):
         shutil.rmtree(target)
     path.mkdir(parents=True, exist_ok=True)
-    (path / MARKER).write_text(
-        "This directory was written by piezojax; `--force` may replace it.\n"
-    )
+    (path / MARKER).write_text(MARKER_TEXT)
     return path
