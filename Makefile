@@ -48,14 +48,14 @@ test-oldest: $(STAMP_OLDEST)
 	$(PY_OLDEST) -m pytest -q $(XDIST)
 
 lint: $(STAMP)
-	$(VENV)/bin/ruff check piezojax tests experiments tools
-	$(VENV)/bin/ruff format --check piezojax tests experiments tools
+	$(VENV)/bin/ruff check piezojax tests experiments tools benchmarks
+	$(VENV)/bin/ruff format --check piezojax tests experiments tools benchmarks
 
 docs: $(STAMP)
 	NO_MKDOCS_2_WARNING=1 $(VENV)/bin/mkdocs build --strict --quiet --site-dir site
 
 bench: $(STAMP)
-	$(PY) experiments/bench_simulate.py --out results/bench
+	$(PY) benchmarks/bench_simulate.py --out results/bench
 
 clean:
 	rm -rf $(VENV) $(VENV_OLDEST) results site .pytest_cache

@@ -39,20 +39,20 @@ import warnings
 import jax
 
 jax.config.update("jax_enable_x64", True)
-from piezojax.xla_flags import use_small_loops  # noqa: E402
+from piezojax._xla.flags import use_small_loops  # noqa: E402
 
 use_small_loops()  # XLA:CPU's one-kernel loops, before the first computation (xla_flags)
 
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from piezojax.closed_loop import SimulationDiverged, simulate  # noqa: E402
-from piezojax.config import load_config  # noqa: E402
-from piezojax.drive_plants import CreepPlantParams, PIPlantParams, TwoPolePlantParams  # noqa: E402
+from piezojax.config.simulation import load_config  # noqa: E402
 from piezojax.io import prepare_output_dir, write_json, write_text  # noqa: E402
-from piezojax.metrics import trajectory_metrics  # noqa: E402
-from piezojax.params import TABLE_I, GeneralizedPlantParams, PlantParams  # noqa: E402
-from piezojax.plots import new_figure, save_figure  # noqa: E402
+from piezojax.models.drive_plants import CreepPlantParams, PIPlantParams, TwoPolePlantParams  # noqa: E402
+from piezojax.models.params import TABLE_I, GeneralizedPlantParams, PlantParams  # noqa: E402
+from piezojax.plots.simulation import new_figure, save_figure  # noqa: E402
+from piezojax.sim.loop import SimulationDiverged, simulate  # noqa: E402
+from piezojax.sim.metrics import trajectory_metrics  # noqa: E402
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 #: The models of the comparison that the closed-loop plant can host, and how.

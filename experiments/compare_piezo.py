@@ -16,11 +16,11 @@ import sys
 import jax
 
 jax.config.update("jax_enable_x64", True)
-from piezojax.xla_flags import use_small_loops  # noqa: E402
+from piezojax._xla.flags import use_small_loops  # noqa: E402
 
 use_small_loops()  # XLA:CPU's one-kernel loops, before the first computation (xla_flags)
 
-from piezojax.compare import (  # noqa: E402
+from piezojax.identify.compare import (  # noqa: E402
     compare_models,
     load_compare_config,
     save_comparison,

@@ -22,12 +22,12 @@ import jax
 import numpy as np
 
 jax.config.update("jax_enable_x64", True)
-from piezojax.xla_flags import use_small_loops  # noqa: E402
+from piezojax._xla.flags import use_small_loops  # noqa: E402
 
 use_small_loops()  # XLA:CPU's one-kernel loops, before the first computation (xla_flags)
 
-from piezojax.fit_config import load_fit_config  # noqa: E402
-from piezojax.identify import Record, fit, predict  # noqa: E402
+from piezojax.config.fit import load_fit_config  # noqa: E402
+from piezojax.identify.engine import Record, fit, predict  # noqa: E402
 from piezojax.io import prepare_output_dir, write_json  # noqa: E402
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]

@@ -29,16 +29,16 @@ import numpy as np
 from jax import lax
 
 jax.config.update("jax_enable_x64", True)
-from piezojax.xla_flags import use_small_loops  # noqa: E402
+from piezojax._xla.flags import use_small_loops  # noqa: E402
 
 use_small_loops()  # XLA:CPU's one-kernel loops, before the first computation (xla_flags)
 
-from piezojax.id_models import FORCE, force_combinations  # noqa: E402
-from piezojax.identify import FitOptions, Record, fit  # noqa: E402
-from piezojax.integrate import DOPRI5, rk_step  # noqa: E402
+from piezojax.identify.engine import FitOptions, Record, fit  # noqa: E402
+from piezojax.identify.models import FORCE, force_combinations  # noqa: E402
 from piezojax.io import prepare_output_dir, write_csv, write_json  # noqa: E402
-from piezojax.params import force_coefficients, parameter_set  # noqa: E402
-from piezojax.plant import force_rate, hysteresis_rate  # noqa: E402
+from piezojax.models.params import force_coefficients, parameter_set  # noqa: E402
+from piezojax.models.plant import force_rate, hysteresis_rate  # noqa: E402
+from piezojax.sim.integrate import DOPRI5, rk_step  # noqa: E402
 
 NAMES = ("a1", "a2", "a3", "Ahat", "B", "Gammahat", "f0", "h0")
 OPTS = FitOptions(progress=False, warm_start_steps=20, starts=2, max_iterations=100)

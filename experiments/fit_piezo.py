@@ -28,15 +28,15 @@ import jax
 import numpy as np
 
 jax.config.update("jax_enable_x64", True)
-from piezojax.xla_flags import use_small_loops  # noqa: E402
+from piezojax._xla.flags import use_small_loops  # noqa: E402
 
 use_small_loops()  # XLA:CPU's one-kernel loops, before the first computation (xla_flags)
 
-from piezojax.fit_config import load_fit_config  # noqa: E402
-from piezojax.fit_plots import plot_fit  # noqa: E402
-from piezojax.id_models import displacement_physical  # noqa: E402
-from piezojax.identify import ParamSpec, fit, predict  # noqa: E402
+from piezojax.config.fit import load_fit_config  # noqa: E402
+from piezojax.identify.engine import ParamSpec, fit, predict  # noqa: E402
+from piezojax.identify.models import displacement_physical  # noqa: E402
 from piezojax.io import prepare_output_dir, write_json  # noqa: E402
+from piezojax.plots.fit import plot_fit  # noqa: E402
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 T_TEST = 7.0

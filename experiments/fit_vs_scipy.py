@@ -33,7 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 
 jax.config.update("jax_enable_x64", True)
-from piezojax.xla_flags import use_small_loops  # noqa: E402
+from piezojax._xla.flags import use_small_loops  # noqa: E402
 
 use_small_loops()  # XLA:CPU's one-kernel loops, before the first computation (xla_flags)
 jax.config.update("jax_compilation_cache_dir", tempfile.mkdtemp(prefix="piezojax_jit_"))
@@ -42,11 +42,11 @@ jax.config.update("jax_persistent_cache_min_entry_size_bytes", -1)
 
 from scipy.optimize import least_squares  # noqa: E402
 
-from piezojax.fit_config import load_fit_config  # noqa: E402
-from piezojax.id_models import FORCE, force_combinations  # noqa: E402
-from piezojax.identify import FitOptions, Record, _Problem, _statistics, fit  # noqa: E402
+from piezojax.config.fit import load_fit_config  # noqa: E402
+from piezojax.identify.engine import FitOptions, Record, _Problem, _statistics, fit  # noqa: E402
+from piezojax.identify.models import FORCE, force_combinations  # noqa: E402
 from piezojax.io import prepare_output_dir, write_json  # noqa: E402
-from piezojax.params import force_coefficients, parameter_set  # noqa: E402
+from piezojax.models.params import force_coefficients, parameter_set  # noqa: E402
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 BW_TRUE = dict(m=2.0, c=10.0, k=5e4, A=5e4, B=800.0, Gamma=-1100.0)

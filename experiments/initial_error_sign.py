@@ -16,12 +16,12 @@ import jax
 import numpy as np
 
 jax.config.update("jax_enable_x64", True)
-from piezojax.xla_flags import use_small_loops  # noqa: E402
+from piezojax._xla.flags import use_small_loops  # noqa: E402
 
 use_small_loops()  # XLA:CPU's one-kernel loops, before the first computation (xla_flags)
 
 from piezojax.io import prepare_output_dir, write_json  # noqa: E402
-from piezojax.tune import Tuner, draw_set, load_tune_config  # noqa: E402
+from piezojax.studies.tune import Tuner, draw_set, load_tune_config  # noqa: E402
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 
@@ -42,7 +42,7 @@ def main() -> None:
     e0 = np.asarray(draws.scenario.f0) - float(config.scenario.reference.value(0.0))
     held = np.asarray(m["barrier_held"]) & np.asarray(m["finite"])
     a = config.params.model
-    from piezojax.params import force_coefficients
+    from piezojax.models.params import force_coefficients
 
     c = force_coefficients(a)
     gain_down = float(c.a2 - c.a4 * (c.A + c.B * 2.0 - c.Gamma * 2.0))

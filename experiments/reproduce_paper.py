@@ -54,7 +54,7 @@ def run_config(
     import numpy as np
 
     import piezojax as pj
-    from piezojax.config import load_config
+    from piezojax.config.simulation import load_config
 
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
@@ -132,7 +132,7 @@ def deviations(sig, published) -> dict:
 
 def reproduction_figures(sig, published, out: pathlib.Path, l: float, M1: float, M2: float):
     """Supplementary Figures 1-4 and 6 with the published curves (thin, dashed) overlaid."""
-    from piezojax import plots
+    from piezojax.plots import simulation as plots
 
     pub = published or {}
     t = sig["t"]
@@ -334,13 +334,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--force", action="store_true", help="empty DIR first if it exists")
     args = ap.parse_args(argv)
     jax.config.update("jax_enable_x64", True)
-    from piezojax.xla_flags import use_small_loops
+    from piezojax._xla.flags import use_small_loops
 
     use_small_loops()  # XLA:CPU's one-kernel loops, before the first computation (xla_flags)
 
     import numpy as np
 
-    from piezojax import io, plots
+    from piezojax import io
+    from piezojax.plots import simulation as plots
 
     t_start = time.perf_counter()
     out = io.prepare_output_dir(args.out, args.force)

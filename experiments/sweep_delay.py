@@ -18,14 +18,14 @@ import time
 import jax
 
 jax.config.update("jax_enable_x64", True)
-from piezojax.xla_flags import use_small_loops  # noqa: E402
+from piezojax._xla.flags import use_small_loops  # noqa: E402
 
 use_small_loops()  # XLA:CPU's one-kernel loops, before the first computation (xla_flags)
 
-from piezojax.config import load_config  # noqa: E402
+from piezojax.config.simulation import load_config  # noqa: E402
 from piezojax.io import write_json  # noqa: E402
-from piezojax.scenarios import PlantUncertainty, ScenarioDistribution  # noqa: E402
-from piezojax.sweep import SweepSpec, run_sweep, summarize  # noqa: E402
+from piezojax.studies.scenarios import PlantUncertainty, ScenarioDistribution  # noqa: E402
+from piezojax.studies.sweep import SweepSpec, run_sweep, summarize  # noqa: E402
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 DELAYS_MS = (0, 1, 2, 5, 10, 20)

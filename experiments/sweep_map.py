@@ -19,21 +19,21 @@ import tomllib
 import jax
 
 jax.config.update("jax_enable_x64", True)
-from piezojax.xla_flags import use_small_loops  # noqa: E402
+from piezojax._xla.flags import use_small_loops  # noqa: E402
 
 use_small_loops()  # XLA:CPU's one-kernel loops, before the first computation (xla_flags)
 
 import numpy as np  # noqa: E402
 
 from piezojax.io import write_json  # noqa: E402
-from piezojax.sweep import (  # noqa: E402
+from piezojax.plots.sweep import plot_probability_map  # noqa: E402
+from piezojax.studies.sweep import (  # noqa: E402
     SweepSpec,
     parse_sweep_config,
     probability_map,
     run_sweep,
     summarize,
 )
-from piezojax.sweep_plots import plot_probability_map  # noqa: E402
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 

@@ -31,7 +31,7 @@ os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=4"
 import jax
 jax.config.update("jax_enable_x64", True)
 import numpy as np
-from piezojax.sweep import parse_sweep_config, run_sweep, batch_mesh, METRIC_NAMES
+from piezojax.studies.sweep import parse_sweep_config, run_sweep, batch_mesh, METRIC_NAMES
 raw = tomllib.loads(open(sys.argv[1]).read())
 cfg, spec = parse_sweep_config(raw)
 spec = dataclasses.replace(spec, draws=int(sys.argv[2]), chunk=int(sys.argv[2]))
@@ -95,9 +95,9 @@ def main(argv=None) -> int:
     # throughput, float32 (the library never enables float64; this script does not either)
     import jax
 
+    from piezojax._xla.flags import use_small_loops
     from piezojax.io import write_json
-    from piezojax.sweep import parse_sweep_config, run_sweep, summarize
-    from piezojax.xla_flags import use_small_loops
+    from piezojax.studies.sweep import parse_sweep_config, run_sweep, summarize
 
     use_small_loops()  # XLA:CPU's one-kernel loops, before the first computation (xla_flags)
 

@@ -28,12 +28,18 @@ import jax
 import numpy as np
 
 jax.config.update("jax_enable_x64", True)
-from piezojax.xla_flags import use_small_loops  # noqa: E402
+from piezojax._xla.flags import use_small_loops  # noqa: E402
 
 use_small_loops()  # XLA:CPU's one-kernel loops, before the first computation (xla_flags)
 
 from piezojax.io import prepare_output_dir, write_json  # noqa: E402
-from piezojax.tune import (  # noqa: E402
+from piezojax.plots.tune import (  # noqa: E402
+    plot_law_comparison,
+    plot_learning_curve,
+    plot_search_comparison,
+    plot_test_distributions,
+)
+from piezojax.studies.tune import (  # noqa: E402
     SET_TAGS,
     Tuner,
     draw_set,
@@ -42,12 +48,6 @@ from piezojax.tune import (  # noqa: E402
     random_search,
     summary,
     tune,
-)
-from piezojax.tune_plots import (  # noqa: E402
-    plot_law_comparison,
-    plot_learning_curve,
-    plot_search_comparison,
-    plot_test_distributions,
 )
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]

@@ -2,8 +2,32 @@
 pressing on a deformable object, under a nonlinear observer and a barrier-Lyapunov saturated force
 controller (Flores & Rakotondrabe, IEEE L-CSS 2023). The public API is listed in ``__all__``."""
 
-from .bouc_wen import bouc_wen_rate
-from .closed_loop import (
+from piezojax._xla.flags import use_small_loops
+from piezojax.models.bouc_wen import bouc_wen_rate
+from piezojax.models.controllers import (
+    CONTROLLER_KINDS,
+    ControllerGains,
+    check_controller,
+    control_law,
+)
+from piezojax.models.nonsmooth import barrier_ratio, saturation
+from piezojax.models.observer import (
+    InfeasibleObserverError,
+    ObserverGains,
+    check_observer,
+    error_eigenvalues,
+    observer_gain,
+    solve_S,
+)
+from piezojax.models.params import (
+    ForceCoefficients,
+    PlantParams,
+    check_plant,
+    force_coefficients,
+    parameter_set,
+)
+from piezojax.models.signals import Constant, PaperDisturbance, SignalSum, Squdel, Step, SumOfSines
+from piezojax.sim.loop import (
     SIGNAL_NAMES,
     LoopCarry,
     LoopParams,
@@ -17,26 +41,7 @@ from .closed_loop import (
     stage_inputs,
     step,
 )
-from .controllers import CONTROLLER_KINDS, ControllerGains, check_controller, control_law
-from .metrics import trajectory_metrics
-from .nonsmooth import barrier_ratio, saturation
-from .observer import (
-    InfeasibleObserverError,
-    ObserverGains,
-    check_observer,
-    error_eigenvalues,
-    observer_gain,
-    solve_S,
-)
-from .params import (
-    ForceCoefficients,
-    PlantParams,
-    check_plant,
-    force_coefficients,
-    parameter_set,
-)
-from .signals import Constant, PaperDisturbance, SignalSum, Squdel, Step, SumOfSines
-from .xla_flags import use_small_loops
+from piezojax.sim.metrics import trajectory_metrics
 
 __version__ = "0.1.0"
 
@@ -82,10 +87,25 @@ __all__ = [
 ]
 
 # Identification (issue 3): the generic engine, the three models, records and fit configs.
-from .fit_config import load_fit_config  # noqa: E402
-from .id_models import DISPLACEMENT, FORCE, OSCILLATOR, force_combinations, force_physical  # noqa: E402
-from .identify import FitError, FitOptions, FitResult, Model, ParamSpec, Record, fit, predict  # noqa: E402
-from .records import load_record  # noqa: E402
+from piezojax.config.fit import load_fit_config  # noqa: E402
+from piezojax.identify.engine import (  # noqa: E402
+    FitError,
+    FitOptions,
+    FitResult,
+    Model,
+    ParamSpec,
+    Record,
+    fit,
+    predict,
+)
+from piezojax.identify.models import (  # noqa: E402
+    DISPLACEMENT,
+    FORCE,
+    OSCILLATOR,
+    force_combinations,
+    force_physical,
+)
+from piezojax.identify.records import load_record  # noqa: E402
 
 __all__ += [
     "DISPLACEMENT", "FORCE", "OSCILLATOR", "FitError", "FitOptions", "FitResult", "Model",
@@ -94,8 +114,14 @@ __all__ += [
 ]  # fmt: skip
 
 # Sweeps, scenario families and the worst-case disturbance search (issue 5).
-from .attack import AttackSpec, KnotDisturbance, bisect, gradient_attack, random_search  # noqa: E402
-from .scenarios import (  # noqa: E402
+from piezojax.studies.attack import (  # noqa: E402
+    AttackSpec,
+    KnotDisturbance,
+    bisect,
+    gradient_attack,
+    random_search,
+)
+from piezojax.studies.scenarios import (  # noqa: E402
     CompositeDisturbance,
     DisturbanceFamily,
     Draw,
@@ -104,7 +130,7 @@ from .scenarios import (  # noqa: E402
     draw_batch,
     noise_sequence,
 )
-from .sweep import SweepResult, SweepSpec, online_metrics, run_sweep  # noqa: E402
+from piezojax.studies.sweep import SweepResult, SweepSpec, online_metrics, run_sweep  # noqa: E402
 
 __all__ += [
     "AttackSpec", "CompositeDisturbance", "DisturbanceFamily", "Draw", "KnotDisturbance",
@@ -113,7 +139,7 @@ __all__ += [
     "run_sweep",
 ]  # fmt: skip
 
-from .tune import (  # noqa: E402
+from piezojax.studies.tune import (  # noqa: E402
     GainMap,
     Objective,
     Tuner,
@@ -124,20 +150,20 @@ from .tune import (  # noqa: E402
     parse_tune_config,
     tune,
 )
-from .tune import random_search as random_gain_search  # noqa: E402
+from piezojax.studies.tune import random_search as random_gain_search  # noqa: E402
 
 __all__ += [
     "GainMap", "Objective", "TuneResult", "TuneSpec", "Tuner", "draw_set", "load_tune_config",
     "parse_tune_config", "random_gain_search", "tune",
 ]  # fmt: skip
 
-from .compare import CompareSpec, compare_models, load_compare_config  # noqa: E402
-from .hysteresis_models import HYSTERESIS_MODELS  # noqa: E402
-from .params import GeneralizedPlantParams  # noqa: E402
+from piezojax.identify.compare import CompareSpec, compare_models, load_compare_config  # noqa: E402
+from piezojax.identify.hysteresis import HYSTERESIS_MODELS  # noqa: E402
+from piezojax.models.params import GeneralizedPlantParams  # noqa: E402
 
 __all__ += ["CompareSpec", "GeneralizedPlantParams", "HYSTERESIS_MODELS", "compare_models",
             "load_compare_config"]  # fmt: skip
 
-from .drive_plants import CreepPlantParams, PIPlantParams, TwoPolePlantParams  # noqa: E402
+from piezojax.models.drive_plants import CreepPlantParams, PIPlantParams, TwoPolePlantParams  # noqa: E402
 
 __all__ += ["CreepPlantParams", "PIPlantParams", "TwoPolePlantParams"]

@@ -6,7 +6,7 @@ import pathlib
 import jax
 import pytest
 
-from piezojax.xla_flags import use_small_loops
+from piezojax._xla.flags import use_small_loops
 
 jax.config.update("jax_enable_x64", True)
 use_small_loops()

@@ -32,7 +32,7 @@ growth it measures (``test_sweep.test_reproduce_matches_the_row``).
 
 import numpy as np
 
-from piezojax.integrate import tableau
+from piezojax.sim.integrate import tableau
 
 #: ulps per stage and step of a derivative (module docstring)
 DERIVATIVE_ULPS = 16

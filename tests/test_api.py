@@ -12,7 +12,7 @@ import pytest
 
 import piezojax
 from piezojax import SIGNAL_NAMES, simulate, trajectory_metrics
-from piezojax.config import load_config, parse_config
+from piezojax.config.simulation import load_config, parse_config
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 PAPER = ROOT / "configs" / "paper.toml"

@@ -13,8 +13,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from piezojax import cli
-from piezojax.attack import (
+from piezojax.cli import app as cli
+from piezojax.studies.attack import (
     AttackSpec,
     KnotDisturbance,
     bisect,
@@ -74,7 +74,7 @@ def test_bisection_brackets_a_monotone_threshold():
 def loop():
     import tomllib
 
-    from piezojax.config import parse_config
+    from piezojax.config.simulation import parse_config
 
     cfg = parse_config(tomllib.loads(short_text()))
     return cfg.params, cfg.scenario, cfg.settings
@@ -125,9 +125,9 @@ def test_cli_attack_writes_its_files(tmp_path, loop):
 def test_spacing_past_the_horizon_and_starts_that_cannot_fit_are_refused(loop):
     import tomllib
 
-    from piezojax.attack import check_attack
-    from piezojax.cli_sweep import parse_attack_config
-    from piezojax.config import ConfigError
+    from piezojax.cli.sweep import parse_attack_config
+    from piezojax.config.simulation import ConfigError
+    from piezojax.studies.attack import check_attack
 
     def refused(extra):
         with pytest.raises(ConfigError) as err:

@@ -15,10 +15,10 @@ import numpy as np
 import pytest
 
 import piezojax
-from piezojax import cli
-from piezojax.closed_loop import SIGNAL_NAMES, SimulationDiverged, simulate
-from piezojax.config import load_config
-from piezojax.metrics import trajectory_metrics
+from piezojax.cli import app as cli
+from piezojax.config.simulation import load_config
+from piezojax.sim.loop import SIGNAL_NAMES, SimulationDiverged, simulate
+from piezojax.sim.metrics import trajectory_metrics
 
 PAPER = pathlib.Path(__file__).resolve().parents[1] / "configs" / "paper.toml"
 REQUIRED_COLUMNS = ("t", "f", "f_ref", "e", "u", "u_dot", "h", "f_hat", "h_hat", "delta",

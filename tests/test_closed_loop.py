@@ -29,7 +29,7 @@ from piezojax import (
     simulate,
     trajectory_metrics,
 )
-from piezojax.signals import Constant
+from piezojax.models.signals import Constant
 
 STATES = ("f", "h", "u", "f_hat", "h_hat", "delta_hat", "int_e")
 
@@ -211,7 +211,7 @@ def test_vmap_equals_python_loop():
 
 
 def test_new_parameter_values_do_not_recompile():
-    from piezojax.closed_loop import _run_compiled
+    from piezojax.sim.loop import _run_compiled
 
     st = SimSettings(t_end=0.5)
     sc = Scenario.create(Squdel.create(), PaperDisturbance.create(1.0))

@@ -10,11 +10,11 @@ import pathlib
 import numpy as np
 import pytest
 
-from piezojax import cli
-from piezojax.compare import information_criteria, load_compare_config
-from piezojax.config import ConfigError
-from piezojax.id_models import DISPLACEMENT
-from piezojax.identify import Record, predict
+from piezojax.cli import app as cli
+from piezojax.config.simulation import ConfigError
+from piezojax.identify.compare import information_criteria, load_compare_config
+from piezojax.identify.engine import Record, predict
+from piezojax.identify.models import DISPLACEMENT
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 BW = dict(alpha1=1.0, alpha2=0.01, k=0.13, a=1.5e-4, g=9e-6, B=1.1e-3, offset=-0.1, rho0=0.0,

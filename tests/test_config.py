@@ -11,9 +11,9 @@ import jax
 import numpy as np
 import pytest
 
-from piezojax.config import ConfigError, load_config, parse_config
-from piezojax.observer import observer_gain
-from piezojax.params import PHYSICAL_NAMES, TABLE_I, force_coefficients
+from piezojax.config.simulation import ConfigError, load_config, parse_config
+from piezojax.models.observer import observer_gain
+from piezojax.models.params import PHYSICAL_NAMES, TABLE_I, force_coefficients
 
 PAPER = pathlib.Path(__file__).resolve().parents[1] / "configs" / "paper.toml"
 

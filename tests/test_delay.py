@@ -24,15 +24,21 @@ from piezojax import (
     simulate,
     trajectory_metrics,
 )
-from piezojax.config import ConfigError
-from piezojax.scenarios import (
+from piezojax.config.simulation import ConfigError
+from piezojax.studies.scenarios import (
     PlantUncertainty,
     ScenarioDistribution,
     distribution_from_table,
     draw,
     scenario_key,
 )
-from piezojax.sweep import SweepSpec, online_metrics, parse_sweep_config, reproduce, run_sweep
+from piezojax.studies.sweep import (
+    SweepSpec,
+    online_metrics,
+    parse_sweep_config,
+    reproduce,
+    run_sweep,
+)
 
 Z0 = [1.5, 2.0, 0.0, 0.0, 0.0, 0.0, 0.0]
 

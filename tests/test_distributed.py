@@ -34,7 +34,8 @@ def sweep_text(draws: int = 5) -> str:
 PROBE = r"""
 import sys
 from jax._src import xla_bridge
-from piezojax import cli, cli_sweep
+from piezojax.cli import app as cli
+from piezojax.cli import sweep as cli_sweep
 
 def probe(args):  # stands in for jax.distributed.initialize: was the backend started before?
     print("backend started before initialize:", bool(xla_bridge.backends_are_initialized()))
@@ -55,7 +56,7 @@ def test_initialize_comes_before_the_backend_starts(tmp_path):
 
 
 def test_bad_distributed_arguments_are_one_line(tmp_path, capsys):
-    from piezojax.cli import main
+    from piezojax.cli.app import main
 
     cfg = tmp_path / "sweep.toml"
     cfg.write_text(sweep_text())

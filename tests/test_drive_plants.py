@@ -14,9 +14,9 @@ from reference_loop import SINES, _sines, sampled_reference
 from rounding import rounding_atol
 
 from piezojax import LoopParams, Scenario, SimSettings, Squdel, SumOfSines, parameter_set, simulate
-from piezojax.drive_plants import CreepPlantParams, PIPlantParams, TwoPolePlantParams
-from piezojax.metrics import trajectory_metrics
-from piezojax.params import force_coefficients
+from piezojax.models.drive_plants import CreepPlantParams, PIPlantParams, TwoPolePlantParams
+from piezojax.models.params import force_coefficients
+from piezojax.sim.metrics import trajectory_metrics
 
 STATES = ("f", "h", "u", "f_hat", "h_hat", "delta_hat", "int_e")
 THRESHOLDS = np.array([0.5, 1.0, 2.0, 3.0])

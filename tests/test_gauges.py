@@ -27,16 +27,15 @@ import numpy as np
 import pytest
 from jax import lax
 
-from piezojax.bouc_wen import bouc_wen_rate, generalized_bouc_wen_rate
-from piezojax.drive_plants import play_rates
-from piezojax.hysteresis_models import (
+from piezojax.identify.engine import Record, predict
+from piezojax.identify.hysteresis import (
     DISPLACEMENT_ASYM,
     DISPLACEMENT_GBW,
     asym_physical,
     gbw_physical,
     prandtl_ishlinskii_model,
 )
-from piezojax.id_models import (
+from piezojax.identify.models import (
     DISPLACEMENT,
     FORCE,
     displacement_from_physical,
@@ -44,10 +43,11 @@ from piezojax.id_models import (
     force_combinations,
     force_physical,
 )
-from piezojax.identify import Record, predict
-from piezojax.integrate import DOPRI5, rk_step
-from piezojax.params import PHYSICAL_NAMES, PlantParams, force_coefficients, parameter_set
-from piezojax.plant import force_rate, hysteresis_rate
+from piezojax.models.bouc_wen import bouc_wen_rate, generalized_bouc_wen_rate
+from piezojax.models.drive_plants import play_rates
+from piezojax.models.params import PHYSICAL_NAMES, PlantParams, force_coefficients, parameter_set
+from piezojax.models.plant import force_rate, hysteresis_rate
+from piezojax.sim.integrate import DOPRI5, rk_step
 
 #: Operations per integration step whose rounding ``integration_tolerance`` allows for.
 ROUNDING = 100

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 from rounding import rounding_atol
 
-from piezojax.integrate import tableau
+from piezojax.sim.integrate import tableau
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 GOLDEN = json.loads((ROOT / "tests" / "golden" / "golden.json").read_text())

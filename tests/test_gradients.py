@@ -21,7 +21,7 @@ from piezojax import (
     simulate,
     trajectory_metrics,
 )
-from piezojax.closed_loop import checkpoint_block
+from piezojax.sim.loop import checkpoint_block
 
 NAMES = ("k1", "k2", "theta", "A", "B", "Gamma")
 K_O = float(ObserverGains.create().k_o)  # held fixed while theta moves
@@ -170,7 +170,7 @@ def test_sampled_mode_gradient_finite_and_matches_fd():
 def test_fusion_barriers_are_identities_in_value_jvp_and_vjp():
     """``closed_loop._materialize`` (performance only) must not change a value or a derivative
     in any of its placements, batched or not."""
-    from piezojax.closed_loop import _materialize
+    from piezojax.sim.loop import _materialize
 
     pred = jnp.asarray(True)
     f = lambda x: jnp.tanh(x) * x  # noqa: E731
@@ -191,7 +191,7 @@ def test_stacked_fusion_barrier_is_an_identity_under_every_transformation():
     """Several values pass ``_materialize`` stacked (a primitive with its own batching, JVP and
     transpose rules): values, JVP, VJP, the linear transpose, vmap over some of the values, a
     batched predicate and second derivatives all equal those of the plain function."""
-    from piezojax.closed_loop import _materialize
+    from piezojax.sim.loop import _materialize
 
     pred = jnp.asarray(True)
 

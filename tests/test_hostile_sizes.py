@@ -15,9 +15,9 @@ import numpy as np
 import pytest
 
 from piezojax import limits, simulate
-from piezojax.closed_loop import SimSettings, simulation_bytes
-from piezojax.config import parse_config
-from piezojax.sweep import parse_sweep_config, run_sweep
+from piezojax.config.simulation import parse_config
+from piezojax.sim.loop import SimSettings, simulation_bytes
+from piezojax.studies.sweep import parse_sweep_config, run_sweep
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 PAPER = ROOT / "configs" / "paper.toml"
@@ -90,7 +90,7 @@ def test_memory_check_uses_the_fraction_and_names_the_remedy():
 LIMITED = r"""
 import contextlib, io, json, resource, sys
 resource.setrlimit(resource.RLIMIT_AS, (int(sys.argv[1]), int(sys.argv[1])))
-from piezojax import cli
+from piezojax.cli import app as cli
 out = {}
 for name, argv in json.loads(sys.argv[2]).items():
     err = io.StringIO()

@@ -13,10 +13,9 @@ from rounding import rounding_atol
 from scipy.integrate import solve_ivp
 from scipy.signal import lsim
 
-from piezojax.bouc_wen import abs_power_m1, bouc_wen_rate, generalized_bouc_wen_rate
-from piezojax.closed_loop import SimSettings, simulate
-from piezojax.config import load_config
-from piezojax.hysteresis_models import (
+from piezojax.config.simulation import load_config
+from piezojax.identify.engine import FitOptions, Model, ParamSpec, Record, fit, predict
+from piezojax.identify.hysteresis import (
     DISPLACEMENT_2POLE,
     DISPLACEMENT_ASYM,
     DISPLACEMENT_CREEP,
@@ -30,10 +29,11 @@ from piezojax.hysteresis_models import (
     play_rate,
     prandtl_ishlinskii_model,
 )
-from piezojax.id_models import DISPLACEMENT, MODELS
-from piezojax.identify import FitOptions, Model, ParamSpec, Record, fit, predict
-from piezojax.params import GeneralizedPlantParams, force_coefficients, parameter_set
-from piezojax.plant import force_rate, hysteresis_rate
+from piezojax.identify.models import DISPLACEMENT, MODELS
+from piezojax.models.bouc_wen import abs_power_m1, bouc_wen_rate, generalized_bouc_wen_rate
+from piezojax.models.params import GeneralizedPlantParams, force_coefficients, parameter_set
+from piezojax.models.plant import force_rate, hysteresis_rate
+from piezojax.sim.loop import SimSettings, simulate
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 BW = dict(alpha1=1.0, alpha2=0.01, k=0.13, a=1.5e-4, g=9e-6, B=1.1e-3, offset=-0.1, rho0=0.3,

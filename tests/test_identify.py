@@ -9,17 +9,7 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
-from piezojax.bouc_wen import bouc_wen_rate
-from piezojax.id_models import (
-    DISPLACEMENT,
-    FORCE,
-    OSCILLATOR,
-    displacement_from_physical,
-    displacement_physical,
-    force_combinations,
-    force_physical,
-)
-from piezojax.identify import (
+from piezojax.identify.engine import (
     FitError,
     FitOptions,
     Model,
@@ -30,8 +20,18 @@ from piezojax.identify import (
     simulate_record,
     stage_inputs,
 )
-from piezojax.integrate import RK4
-from piezojax.params import force_coefficients, parameter_set
+from piezojax.identify.models import (
+    DISPLACEMENT,
+    FORCE,
+    OSCILLATOR,
+    displacement_from_physical,
+    displacement_physical,
+    force_combinations,
+    force_physical,
+)
+from piezojax.models.bouc_wen import bouc_wen_rate
+from piezojax.models.params import force_coefficients, parameter_set
+from piezojax.sim.integrate import RK4
 
 FAST = FitOptions(progress=False, warm_start_steps=20, starts=2, max_iterations=60)
 
@@ -132,7 +132,7 @@ def test_fourier_sampling_is_exact_for_a_periodic_sine():
 
 
 def test_fourier_sampling_refuses_dopri5():
-    from piezojax.integrate import DOPRI5
+    from piezojax.sim.integrate import DOPRI5
 
     with pytest.raises(FitError, match="fourier"):
         stage_inputs(np.zeros(16), 0.1, "fourier", DOPRI5, 1)

@@ -9,11 +9,11 @@ import pathlib
 import numpy as np
 import pytest
 
-from piezojax import cli
-from piezojax.id_models import FORCE, force_combinations
-from piezojax.identify import FitError, Record, predict
-from piezojax.params import force_coefficients, parameter_set
-from piezojax.records import check_time_base, load_record
+from piezojax.cli import app as cli
+from piezojax.identify.engine import FitError, Record, predict
+from piezojax.identify.models import FORCE, force_combinations
+from piezojax.identify.records import check_time_base, load_record
+from piezojax.models.params import force_coefficients, parameter_set
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 UNITS = dict(time="s", input="V", output="mN")
@@ -190,7 +190,7 @@ def test_no_data_and_existing_output(tmp_path, force_csv):
 
 
 def test_ready_configs_parse():
-    from piezojax.fit_config import load_fit_config
+    from piezojax.config.fit import load_fit_config
 
     for name in ("fit_force", "fit_piezo", "fit_boucwen_benchmark"):
         cfg = load_fit_config(ROOT / "configs" / f"{name}.toml")

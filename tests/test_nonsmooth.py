@@ -21,7 +21,7 @@ from piezojax import (
     parameter_set,
     saturation,
 )
-from piezojax.nonsmooth import BARRIER_FLOOR, clip, sign
+from piezojax.models.nonsmooth import BARRIER_FLOOR, clip, sign
 
 L, M = 7.0, 7.1
 

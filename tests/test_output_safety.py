@@ -12,7 +12,8 @@ import time
 import pytest
 from test_cli import SHORT, assert_one_error_line, paper_variant, run
 
-from piezojax import cli, io
+from piezojax import io
+from piezojax.cli import app as cli
 from piezojax.io import MARKER, STAGING_SUFFIX, OutputDir, OutputExistsError, check_output_target
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
@@ -132,7 +133,7 @@ def test_out_at_the_configs_directory_is_refused(tmp_path):
 
 
 def test_a_failure_while_writing_leaves_no_output(tmp_path, monkeypatch):
-    from piezojax import plots
+    from piezojax.plots import simulation as plots
 
     config = paper_variant(tmp_path, "short.toml", SHORT)
     real = plots.plot_simulation
@@ -153,7 +154,7 @@ def test_a_failure_while_writing_leaves_no_output(tmp_path, monkeypatch):
 
 
 def test_sweep_on_unwritable_location_fails_before_running(tmp_path, monkeypatch):
-    from piezojax import sweep
+    from piezojax.studies import sweep
 
     def never(*a, **k):
         raise AssertionError("the sweep ran before --out was checked")

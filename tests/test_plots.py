@@ -16,9 +16,9 @@ from piezojax import (
     SimSettings,
     Squdel,
     parameter_set,
-    plots,
     simulate,
 )
+from piezojax.plots import simulation as plots
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
@@ -76,7 +76,7 @@ def test_int_abs_e_is_cumulative_trapezoid():
 def test_no_pyplot_state():
     # Importing and using the module must not pull in pyplot's global figure registry.
     code = (
-        "import sys, numpy as np; from piezojax import plots; "
+        "import sys, numpy as np; from piezojax.plots import simulation as plots; "
         "t = np.linspace(0, 1, 5); plots.plot_hysteresis_loop("
         "{'t': t, 'u': t, 'h': t}, sys.argv[1]); "
         "assert 'matplotlib.pyplot' not in sys.modules"

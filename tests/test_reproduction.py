@@ -24,7 +24,7 @@ from piezojax import (
     parameter_set,
     simulate,
 )
-from piezojax.integrate import DOPRI5
+from piezojax.sim.integrate import DOPRI5
 
 
 @pytest.fixture(scope="module")

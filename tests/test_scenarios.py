@@ -10,9 +10,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from piezojax.config import ConfigError, load_config
-from piezojax.params import PHYSICAL_NAMES, TABLE_I
-from piezojax.scenarios import (
+from piezojax.config.simulation import ConfigError, load_config
+from piezojax.models.params import PHYSICAL_NAMES, TABLE_I
+from piezojax.models.signals import PaperDisturbance
+from piezojax.studies.scenarios import (
     CompositeDisturbance,
     DisturbanceFamily,
     PlantUncertainty,
@@ -25,7 +26,6 @@ from piezojax.scenarios import (
     noise_sequence,
     scenario_key,
 )
-from piezojax.signals import PaperDisturbance
 
 PAPER = pathlib.Path(__file__).resolve().parents[1] / "configs" / "paper.toml"
 EPS = np.finfo(np.float64).eps

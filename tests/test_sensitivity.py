@@ -19,13 +19,13 @@ from piezojax import (
     SimSettings,
     Squdel,
     parameter_set,
-    sensitivity,
     simulate,
     trajectory_metrics,
 )
-from piezojax.closed_loop import pack_model, prepare
-from piezojax.params import PHYSICAL_NAMES
-from piezojax.sensitivity import forward_sensitive
+from piezojax.gradients import sensitivity
+from piezojax.gradients.sensitivity import forward_sensitive
+from piezojax.models.params import PHYSICAL_NAMES
+from piezojax.sim.loop import pack_model, prepare
 
 
 def _toy(x, c, n):
@@ -428,7 +428,7 @@ def test_sampled_mode_gradient_takes_the_reverse_pass(monkeypatch):
     """The sampled mode's default gradient w.r.t. k1 is the reverse pass: the sensitivity
     program (the forward-mode variant of the loop) is never traced, and the gradient equals
     the one by forward sensitivities, asked for explicitly."""
-    from piezojax import closed_loop
+    from piezojax.sim import loop as closed_loop
 
     st = SimSettings(t_end=0.05, mode="sampled", save=("t", "e", "u"))
     params = LoopParams.create(parameter_set(1))
@@ -458,7 +458,7 @@ def test_sampled_mode_gradient_takes_the_reverse_pass(monkeypatch):
 def test_online_metrics_gradient_equals_the_reverse_pass():
     """``sweep.online_metrics`` (noise, a voltage limit): the gradient of a mix of its metrics
     w.r.t. (k1, theta) by forward sensitivities equals the reverse pass's."""
-    from piezojax.sweep import online_metrics
+    from piezojax.studies.sweep import online_metrics
 
     st = SimSettings(t_end=0.5)
     sc = Scenario.create(Squdel.create(), PaperDisturbance.create(1.0))

@@ -20,9 +20,10 @@ import numpy as np
 import pytest
 from rounding import rounding_rtol
 
-from piezojax import cli, simulate, trajectory_metrics
-from piezojax.config import ConfigError
-from piezojax.scenarios import (
+from piezojax import simulate, trajectory_metrics
+from piezojax.cli import app as cli
+from piezojax.config.simulation import ConfigError
+from piezojax.studies.scenarios import (
     DisturbanceFamily,
     PlantUncertainty,
     ScenarioDistribution,
@@ -30,7 +31,7 @@ from piezojax.scenarios import (
     noise_sequence,
     scenario_key,
 )
-from piezojax.sweep import (
+from piezojax.studies.sweep import (
     METRIC_NAMES,
     SweepSpec,
     bytes_per_scenario,
@@ -216,7 +217,7 @@ jax.config.update("jax_enable_x64", True)
 import numpy as np, tomllib
 sys.path.insert(0, sys.argv[1])
 from test_sweep import sweep_text
-from piezojax.sweep import parse_sweep_config, run_sweep, batch_mesh, METRIC_NAMES
+from piezojax.studies.sweep import parse_sweep_config, run_sweep, batch_mesh, METRIC_NAMES
 config, spec = parse_sweep_config(tomllib.loads(sweep_text()))
 one = run_sweep(spec, config.params, config.scenario, config.settings, mesh=None)
 import dataclasses
@@ -300,7 +301,7 @@ def test_cli_sweep_writes_its_files(tmp_path, chunked):
 @pytest.mark.slow
 def test_compiled_memory_is_flat_in_the_horizon(sweep_config):
     """XLA's own accounting: the chunk's temporaries do not grow with the horizon."""
-    from piezojax.sweep import make_chunk_fn
+    from piezojax.studies.sweep import make_chunk_fn
 
     config, spec = sweep_config
     sizes = []

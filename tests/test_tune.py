@@ -14,14 +14,14 @@ import optax
 import pytest
 from rounding import derivative_atol, rounding_rtol
 
-from piezojax.cli import main
-from piezojax.closed_loop import simulate
-from piezojax.config import ConfigError, load_config
-from piezojax.controllers import check_controller
-from piezojax.metrics import trajectory_metrics
-from piezojax.observer import check_observer, error_eigenvalues
-from piezojax.scenarios import noise_sequence
-from piezojax.tune import (
+from piezojax.cli.app import main
+from piezojax.config.simulation import ConfigError, load_config
+from piezojax.models.controllers import check_controller
+from piezojax.models.observer import check_observer, error_eigenvalues
+from piezojax.sim.loop import simulate
+from piezojax.sim.metrics import trajectory_metrics
+from piezojax.studies.scenarios import noise_sequence
+from piezojax.studies.tune import (
     ORDER,
     GainMap,
     Objective,
@@ -342,7 +342,7 @@ def test_tuning_lowers_the_objective_and_random_search_uses_the_same_box(problem
 
 def test_sliding_mode_sign_is_smoothed_only_while_training():
     config, spec, _ = parse_tune_config(tomllib.loads(tune_text("smc_ff")))
-    from piezojax.tune import _train_params
+    from piezojax.studies.tune import _train_params
 
     assert float(config.params.controller.sign_eps) == 0.0
     assert float(_train_params(config.params, spec.objective).controller.sign_eps) == 0.01

@@ -5,8 +5,8 @@ import jax.numpy as jnp
 import pytest
 
 import piezojax as pj
-from piezojax import xla_flags
-from piezojax.xla_flags import OPTION, small_loop_threshold, small_loops_active, use_small_loops
+from piezojax._xla import flags as xla_flags
+from piezojax._xla.flags import OPTION, small_loop_threshold, small_loops_active, use_small_loops
 
 
 @pytest.mark.parametrize("flags, want", [

@@ -306,7 +306,7 @@ class GeneratorError(RuntimeError):
 def _allowed_from_error(call, what: str) -> tuple[str, ...]:
     """The keys a check lists when it meets the unknown key ``PROBE``: the code's own list
     where it is written inline rather than as a module-level table."""
-    from piezojax.config import ConfigError
+    from piezojax.config.simulation import ConfigError
 
     try:
         call()
@@ -428,12 +428,12 @@ def choices(values) -> str:
 
 
 def simulate_sections() -> list[str]:
-    from piezojax import config as C
-    from piezojax.closed_loop import MODES, WIRINGS
-    from piezojax.controllers import CONTROLLER_KINDS, FEEDBACKS, GAIN_NAMES, NOMINAL_GAINS
-    from piezojax.integrate import TABLEAUX
-    from piezojax.observer import observer_gain
-    from piezojax.params import PHYSICAL_NAMES
+    from piezojax.config import simulation as C
+    from piezojax.models.controllers import CONTROLLER_KINDS, FEEDBACKS, GAIN_NAMES, NOMINAL_GAINS
+    from piezojax.models.observer import observer_gain
+    from piezojax.models.params import PHYSICAL_NAMES
+    from piezojax.sim.integrate import TABLEAUX
+    from piezojax.sim.loop import MODES, WIRINGS
 
     base = _minimal()
     with _x64():
@@ -517,7 +517,7 @@ def simulate_sections() -> list[str]:
 
 
 def scenario_sections(where: str) -> list[str]:
-    from piezojax.scenarios import (
+    from piezojax.studies.scenarios import (
         _FAMILY_KEYS,
         _PLANT_KEYS,
         FAMILIES,
@@ -564,9 +564,9 @@ def scenario_sections(where: str) -> list[str]:
 
 
 def sweep_sections() -> list[str]:
-    from piezojax import config as C
-    from piezojax import sweep as S
-    from piezojax.scenarios import ScenarioDistribution
+    from piezojax.config import simulation as C
+    from piezojax.studies import sweep as S
+    from piezojax.studies.scenarios import ScenarioDistribution
 
     base = _minimal()
     sweep_defaults = _fields(S.SweepSpec)
@@ -621,7 +621,7 @@ def sweep_sections() -> list[str]:
 
 def tune_sections() -> list[str]:
     # ``piezojax.tune`` is also the name of the public function: import the module by path
-    T = importlib.import_module("piezojax.tune")
+    T = importlib.import_module("piezojax.studies.tune")
 
     spec_defaults = _fields(T.TuneSpec)
     spec_defaults["margin"] = _fields(T.GainMap)["margin"]
@@ -662,9 +662,9 @@ def tune_sections() -> list[str]:
 
 
 def attack_sections() -> list[str]:
-    from piezojax import cli  # noqa: F401  (first: importing cli_sweep alone is circular)
-    from piezojax.attack import AttackSpec
-    from piezojax.cli_sweep import parse_attack_config
+    from piezojax.cli import app as cli  # noqa: F401  (first: importing cli_sweep alone is circular)
+    from piezojax.cli.sweep import parse_attack_config
+    from piezojax.studies.attack import AttackSpec
 
     base = _minimal()
     keys = _allowed_from_error(
@@ -686,10 +686,10 @@ def attack_sections() -> list[str]:
 
 
 def fit_sections() -> list[str]:
-    from piezojax import fit_config as F
-    from piezojax.id_models import MODELS
-    from piezojax.identify import INPUT_SAMPLINGS, FitOptions, ParamSpec
-    from piezojax.integrate import TABLEAUX
+    from piezojax.config import fit as F
+    from piezojax.identify.engine import INPUT_SAMPLINGS, FitOptions, ParamSpec
+    from piezojax.identify.models import MODELS
+    from piezojax.sim.integrate import TABLEAUX
 
     cfg = F.parse_fit_config({"model": {"name": "force"}})
     opts = _fields(FitOptions)
@@ -758,7 +758,7 @@ def fit_sections() -> list[str]:
 
 
 def compare_sections() -> list[str]:
-    from piezojax.compare import _COMPARE_KEYS
+    from piezojax.identify.compare import _COMPARE_KEYS
 
     out = [
         "## Compare configurations",
@@ -773,7 +773,7 @@ def compare_sections() -> list[str]:
 
 
 def cli_sections() -> list[str]:
-    from piezojax import cli
+    from piezojax.cli import app as cli
 
     out = [
         "## Command line",

@@ -35,9 +35,9 @@ def simulate_configs() -> list[pathlib.Path]:
 
 def simulate_golden(path: pathlib.Path) -> dict:
     """One simulate config at ``T_END``: its settings, metrics and strided signals."""
-    from piezojax.closed_loop import simulate
-    from piezojax.config import load_config
-    from piezojax.metrics import trajectory_metrics
+    from piezojax.config.simulation import load_config
+    from piezojax.sim.loop import simulate
+    from piezojax.sim.metrics import trajectory_metrics
 
     config = load_config(path)
     s = config.settings.replace(t_end=T_END)
@@ -52,7 +52,7 @@ def simulate_golden(path: pathlib.Path) -> dict:
 
 def sweep_golden() -> dict:
     """The sweep of ``SWEEP``: its per-scenario columns."""
-    from piezojax.sweep import parse_sweep_config, run_sweep
+    from piezojax.studies.sweep import parse_sweep_config, run_sweep
 
     name, t_end, n = SWEEP
     raw = tomllib.loads((ROOT / "configs" / name).read_text())
@@ -75,7 +75,7 @@ def record() -> dict:
 
 
 def main() -> int:
-    from piezojax.xla_flags import use_small_loops
+    from piezojax._xla.flags import use_small_loops
 
     jax.config.update("jax_enable_x64", True)
     use_small_loops()

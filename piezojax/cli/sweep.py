@@ -1,0 +1,284 @@
+"""``piezojax sweep`` and ``piezojax attack`` (registered into ``piezojax.cli``'s subcommands).
+
+``sweep CONFIG.toml --out DIR [--force] [--limit N] [--no-progress] [--distributed ...]``
+    A Monte Carlo / grid sweep (``piezojax.sweep``): writes ``DIR/sweep.csv`` (one row per
+    scenario: index, grid cell and draw, grid values, the drawn plant and disturbance gain,
+    every metric and design condition), ``DIR/summary.json`` (overall and per-cell probability
+    that |e| < l held, quantiles, failing scenarios, throughput), ``DIR/config.toml`` (the input,
+    verbatim) and figures (``p_barrier.png``, ``histograms.png``, ``worst.png``).
+
+``attack CONFIG.toml --out DIR [--force]``
+    Worst-case disturbance search (``piezojax.attack``): writes ``DIR/attack.json``,
+    ``DIR/worst_disturbance.csv`` (the worst trajectory), ``DIR/config.toml`` and figures.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import pathlib
+import sys
+import tomllib
+
+import jax
+import numpy as np
+
+from piezojax import __version__
+from piezojax.cli.app import (
+    CONFIG,
+    EXIT_OK,
+    FORCE,
+    OUT,
+    arg,
+    output_dir,
+    peek_dtype,
+    subcommand,
+)
+from piezojax.config.simulation import ConfigError
+from piezojax.io import write_bytes, write_csv, write_json
+
+LIMIT = arg("--limit", type=int, default=None, metavar="N",
+            help="evaluate only the first N scenarios (a quick look at a large sweep)")  # fmt: skip
+NO_PROGRESS = arg("--no-progress", action="store_true", help="no progress bar")
+DISTRIBUTED = arg("--distributed", action="store_true",
+                  help="call jax.distributed.initialize() first (run the same command on every "
+                  "host; Slurm/Open MPI/TPU are detected, else give --coordinator, "
+                  "--num-processes and --process-id); process 0 writes the files")  # fmt: skip
+COORDINATOR = arg("--coordinator", default=None, metavar="HOST:PORT",
+                  help="with --distributed: the coordinator's address (process 0's host)")  # fmt: skip
+NUM_PROCESSES = arg("--num-processes", type=int, default=None, metavar="N",
+                    help="with --distributed: number of processes (hosts)")  # fmt: skip
+PROCESS_ID = arg("--process-id", type=int, default=None, metavar="I",
+                 help="with --distributed: this process's index, 0..N-1")  # fmt: skip
+
+
+def _initialize_distributed(args: argparse.Namespace) -> None:
+    """``jax.distributed.initialize`` from the command line. It must come before anything
+    starts JAX's backend (creating an array does, so parsing the configuration does), hence
+    it is the subcommand's first call. On CPU the processes exchange results through JAX's
+    CPU collectives, gloo unless another implementation is configured (without one, a CPU
+    computation across processes cannot run)."""
+    if not args.distributed:
+        if any(x is not None for x in (args.coordinator, args.num_processes, args.process_id)):
+            raise ConfigError("--coordinator/--num-processes/--process-id need --distributed")
+        return
+    n, i = args.num_processes, args.process_id
+    if n is not None and n < 1:
+        raise ConfigError(f"--num-processes must be >= 1, got {n}")
+    if i is not None and not (i >= 0 and (n is None or i < n)):
+        raise ConfigError(f"--process-id must be in 0..{'N-1' if n is None else n - 1}, got {i}")
+    if jax.config.jax_cpu_collectives_implementation is None:
+        jax.config.update("jax_cpu_collectives_implementation", "gloo")
+    kw = {k: v for k, v in (("coordinator_address", args.coordinator),
+                            ("num_processes", n), ("process_id", i)) if v is not None}  # fmt: skip
+    try:
+        jax.distributed.initialize(**kw)
+    except (RuntimeError, ValueError) as err:  # no coordinator, a timeout, missing arguments
+        raise ConfigError(
+            f"jax.distributed.initialize failed ({' '.join(str(err).split())[:300]}); check "
+            "--coordinator HOST:PORT (process 0's host), --num-processes and --process-id"
+        ) from None
+
+
+def _read_raw(path: pathlib.Path) -> tuple[dict, bytes]:
+    path = pathlib.Path(path)
+    if peek_dtype(path) == "float64" and not jax.config.jax_enable_x64:
+        jax.config.update("jax_enable_x64", True)
+    try:
+        source = path.read_bytes()
+    except FileNotFoundError:
+        raise ConfigError(f"config file not found: {path}") from None
+    try:
+        raw = tomllib.loads(source.decode())
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as err:
+        raise ConfigError(f"{path} is not valid TOML: {err}") from None
+    return raw, source
+
+
+def _copy_config(out: pathlib.Path, source: bytes) -> None:
+    write_bytes(out / "config.toml", source)
+
+
+@subcommand("sweep", "Monte Carlo / grid robustness sweep from a TOML config", CONFIG, OUT,
+            FORCE, LIMIT, NO_PROGRESS, DISTRIBUTED, COORDINATOR, NUM_PROCESSES,
+            PROCESS_ID)  # fmt: skip
+def run_sweep_command(args: argparse.Namespace) -> int:
+    """Run the sweep described by CONFIG.toml (a simulate config plus a [sweep] section) and
+    write into DIR: sweep.csv (one row per scenario), summary.json (probability that |e| < l
+    held, quantiles of max|e| and iae, failing scenarios, throughput), config.toml (verbatim)
+    and PNG figures (probability map, histograms, worst trajectories)."""
+    from piezojax.plots import sweep as sweep_plots
+    from piezojax.sim.loop import simulate
+    from piezojax.studies.sweep import (
+        parse_sweep_config,
+        probability_map,
+        reproduce,
+        run_sweep,
+        summarize,
+        with_max_delay,
+    )
+
+    _initialize_distributed(args)  # first: parsing the config starts JAX's backend
+    raw, source = _read_raw(args.config)
+    config, spec = parse_sweep_config(raw)
+    if args.limit is not None and args.limit < 1:
+        raise ConfigError(f"--limit must be >= 1, got {args.limit}")
+    writer = jax.process_index() == 0
+    staged = output_dir(args, args.config) if writer else None
+    s = config.settings
+    progress = not args.no_progress and sys.stderr.isatty()
+    result = run_sweep(spec, config.params, config.scenario, s, progress=progress,
+                       limit=args.limit)  # fmt: skip
+    if not writer:  # every process computed its shards; process 0 gathered and writes
+        return EXIT_OK
+    summary = summarize(result)
+    summary["run"].update(n_processes=jax.process_count(), config=str(args.config), mode=s.mode, method=s.method, dt=s.dt,
+                          dtype=config.dtype, piezojax_version=__version__,
+                          jax_version=jax.__version__)  # fmt: skip
+    out = staged.path
+    cols = {k: np.asarray(v, dtype=float) for k, v in result.columns.items()}
+    write_csv(out / "sweep.csv", cols, precision=12)
+    write_json(out / "summary.json", summary)
+    _copy_config(out, source)
+
+    l = float(config.params.controller.l)
+    sweep_plots.plot_probability_map(probability_map(result), spec.axes, out / "p_barrier.png",
+                                     title=f"{pathlib.Path(args.config).stem}: P(|e| < l held), "
+                                     f"{spec.draws} draws per cell")  # fmt: skip
+    sweep_plots.plot_histograms(result.columns, l, out / "histograms.png")
+    worst = np.argsort(-np.nan_to_num(result.columns["max_abs_e"], nan=np.inf))[:4]
+    trajs = []
+    for i in worst:
+        d, noise = reproduce(spec, config.params, config.scenario, s, int(i))
+        tr = simulate(d.params, d.scenario,
+                      with_max_delay(s, spec).replace(save=("t", "e", "delta")), noise,
+                      check=False, delay=int(d.delay))  # fmt: skip
+        trajs.append((f"#{int(i)}: max|e| = {result.columns['max_abs_e'][i]:.3g}",
+                      {k: np.asarray(v) for k, v in tr.signals.items()}))  # fmt: skip
+    sweep_plots.plot_worst_trajectories(trajs, l, out / "worst.png")
+    out = staged.commit()
+
+    o, run = summary["overall"], summary["run"]
+    lo, hi = o["p_barrier_held_95ci"]
+    print(f"swept {run['n_scenarios']} scenarios ({run['n_cells']} cell(s) x {spec.draws} "
+          f"draws) of {s.t_end:g} s on {run['n_devices']} device(s) in "
+          f"{run['wall_time_s']:.2f} s (+{run['compile_time_s']:.1f} s compile): "
+          f"{run['scenario_seconds_per_second']:.4g} scenario-s/s")  # fmt: skip
+    print(f"  P(|e| < l held) = {o['p_barrier_held']:.4f} (95% CI {lo:.4f}-{hi:.4f}), "
+          f"max|e| median {o['max_abs_e']['q50']:.4g}, q99 {o['max_abs_e']['q99']:.4g}, "
+          f"max {o['max_abs_e']['max']:.4g} mN; {o['n_nonfinite']} non-finite")  # fmt: skip
+    print(f"  wrote sweep.csv, summary.json, config.toml and 3 figures to {out}")
+    return EXIT_OK
+
+
+def _attack_keys() -> tuple[str, ...]:
+    from piezojax.studies.attack import AttackSpec
+
+    return tuple(f.name for f in dataclasses.fields(AttackSpec))
+
+
+def parse_attack_config(raw: dict):
+    """The base ``Config`` (every section but ``[attack]``) and an ``AttackSpec`` from
+    ``[attack]`` (keys: the fields of ``piezojax.attack.AttackSpec``, plus ``random_search =
+    true|false``)."""
+    from piezojax.config.simulation import parse_config
+    from piezojax.studies.attack import AttackSpec
+
+    raw = dict(raw)
+    if "attack" not in raw:
+        raise ConfigError(
+            "missing section [attack] (an attack config is a simulate config plus it)"
+        )
+    at = dict(raw.pop("attack"))
+    rs = at.pop("random_search", True)
+    if not isinstance(rs, bool):
+        raise ConfigError(f"'attack.random_search' must be true or false, got {rs!r}")
+    for k in at:
+        if k not in _attack_keys():
+            raise ConfigError(f"unknown key 'attack.{k}'; allowed: {', '.join(_attack_keys())}, "
+                              "random_search")  # fmt: skip
+    config = parse_config(raw)
+    try:
+        spec = AttackSpec(**at)
+    except (TypeError, ValueError) as err:
+        raise ConfigError(f"[attack]: {err}") from None
+    from piezojax.studies.attack import check_attack
+
+    try:  # knots within the horizon, starts that fit in memory
+        check_attack(spec, config.settings, np.dtype(config.dtype).itemsize)
+    except ValueError as err:
+        raise ConfigError(str(err)) from None
+    return config, spec, rs
+
+
+def _attack_line(r: dict, method: str) -> str:
+    verdict = "BROKEN" if r["broken"] else "held"
+    return (f"  {method:>6}: bound {r['bound']:.4g} mN/s (rate {r['rate_bound']:.4g} mN/s^2): "
+            f"best max|e|/l = {r['best_ratio']:.4g} -> {verdict} ({r['simulations']} sims, "
+            f"{r['wall_time_s']:.1f} s)")  # fmt: skip
+
+
+@subcommand("attack", "worst-case disturbance search by gradient ascent, with bisection on the "
+            "bound and a random-search comparison", CONFIG, OUT, FORCE, NO_PROGRESS)  # fmt: skip
+def run_attack_command(args: argparse.Namespace) -> int:
+    """Search the disturbance (a bounded piecewise-linear spline) that maximises a smooth maximum
+    of |e|/l through the closed loop of CONFIG.toml (a simulate config plus an [attack] section),
+    bisect on the bound for the smallest one that breaks |e| < l, compare with the best of as many
+    random disturbances, and write into DIR: attack.json, worst_disturbance.csv (the worst
+    trajectory found), config.toml (verbatim) and PNG figures."""
+    from piezojax.plots import sweep as sweep_plots
+    from piezojax.studies.attack import bisect, gradient_attack, random_search, simulate_knots
+
+    raw, source = _read_raw(args.config)
+    config, spec, do_random = parse_attack_config(raw)
+    staged = output_dir(args, args.config)
+    p, sc, s = config.params, config.scenario, config.settings
+    budget = spec.starts * spec.iterations
+
+    def log(method):
+        return lambda r: print(_attack_line(r, method), flush=True)
+
+    print(f"attack on {args.config}: {spec.starts} starts x {spec.iterations} iterations per "
+          f"bound, t_end = {s.t_end:g} s, knots every {spec.spacing:g} s")  # fmt: skip
+    res_a = bisect(lambda b: gradient_attack(p, sc, s, spec, b), spec, log("attack"))
+    res_r = None
+    if do_random:
+        res_r = bisect(lambda b: random_search(p, sc, s, spec, b, budget), spec, log("random"))
+
+    out = staged.path
+    l = float(p.controller.l)
+
+    def strip(res):
+        if res is None:
+            return None
+        hist = [{k: v for k, v in r.items() if k != "best_knots"} for r in res["history"]]
+        return dict(threshold=res["threshold"], held_below=res["held_below"], history=hist,
+                    simulations=int(sum(r["simulations"] for r in res["history"])))  # fmt: skip
+
+    summary = dict(
+        attack=strip(res_a), random_search=strip(res_r),
+        spec=dataclasses.asdict(spec),
+        run=dict(config=str(args.config), t_end=s.t_end, dt=s.dt, mode=s.mode, method=s.method,
+                 dtype=config.dtype, l=l, random_budget_per_bound=budget,
+                 piezojax_version=__version__, jax_version=jax.__version__),
+    )  # fmt: skip
+    files = ["attack.json", "config.toml"]
+    worst = res_a["at_threshold"] or max(res_a["history"], key=lambda r: r["best_ratio"])
+    tr = simulate_knots(p, sc, s, spec, worst["best_knots"])
+    sig = {k: np.asarray(v) for k, v in tr.signals.items()}
+    write_csv(out / "worst_disturbance.csv", sig)
+    summary["worst"] = dict(bound=worst["bound"], best_ratio=worst["best_ratio"],
+                            knots=worst["best_knots"].tolist(), spacing=spec.spacing)  # fmt: skip
+    write_json(out / "attack.json", summary)
+    _copy_config(out, source)
+    sweep_plots.plot_attack(sig, l, worst["bound"], worst["rate_bound"], out / "worst.png")
+    hist = [dict(r, method="attack") for r in res_a["history"]]
+    if res_r is not None:
+        hist += [dict(r, method="random") for r in res_r["history"]]
+    sweep_plots.plot_bisection(hist, out / "bisection.png")
+    files += ["worst_disturbance.csv", "worst.png", "bisection.png"]
+    out = staged.commit()
+    print(f"  smallest bound that breaks |e| < l: attack {res_a['threshold']:.4g} mN/s"
+          + ("" if res_r is None else f", random search {res_r['threshold']:.4g} mN/s")
+          + f"; wrote {', '.join(files)} to {out}")  # fmt: skip
+    return EXIT_OK

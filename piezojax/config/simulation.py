@@ -1,0 +1,304 @@
+"""TOML configurations: parse, validate and turn into the loop's pytrees.
+
+Sections and keys are named after SPEC.md's symbols (the README documents every key):
+``[plant]`` (``set``, ``source``, or ``alpha1 alpha2 d_p p c_ob k_ob A B Gamma``; with ``set``
+the named keys override the set's values), ``[model]`` (same keys; what the observer and
+controller assume, default = the plant), ``[observer]`` (``theta l_o k_o`` or ``K3`` in place of
+``k_o``), ``[controller]`` (``kind feedback l k1 k2 L1 M1 L2 M2 k_p k_i beta alpha sign_eps``),
+``[reference]`` and ``[disturbance]`` (``kind`` and that kind's keys), ``[initial]``
+(``f h f_hat h_hat delta_hat allow_outside_barrier``), ``[simulation]`` (``t_end dt mode method
+Ts dtype clip checkpoint remat_step forward_sensitivity_max forward_sensitivity_width``).
+Unknown keys and missing required keys raise ``ConfigError`` naming the key.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import pathlib
+import tomllib
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+
+from piezojax.models.controllers import (
+    CONTROLLER_KINDS,
+    FEEDBACKS,
+    GAIN_NAMES,
+    ControllerGains,
+    check_controller,
+)
+from piezojax.models.observer import ObserverGains, check_observer, k_o_for_K3
+from piezojax.models.params import PHYSICAL_NAMES, PlantParams, check_plant, parameter_set
+from piezojax.models.signals import Constant, PaperDisturbance, Squdel, Step, SumOfSines
+from piezojax.sim.integrate import TABLEAUX
+from piezojax.sim.loop import MODES, LoopParams, Scenario, SimSettings
+
+
+class ConfigError(ValueError):
+    """A configuration that cannot be run; the message names the key and says how to fix it."""
+
+
+SECTIONS = ("plant", "model", "observer", "controller", "reference", "disturbance", "initial",
+            "simulation")  # fmt: skip
+
+#: Signal kinds: (class, required keys, optional keys with defaults).
+SIGNALS: dict[str, tuple[type, tuple[str, ...], dict[str, Any]]] = {
+    "squdel": (Squdel, ("omega", "kappa"), dict(amplitude=1.0, offset=1.0)),
+    "constant": (Constant, ("level",), {}),
+    "step": (Step, ("time", "initial", "final"), {}),
+    "sines": (SumOfSines, ("amplitudes", "omegas"), dict(phases=None, offset=0.0)),
+    "paper": (PaperDisturbance, ("gain",), {}),
+    "none": (Constant, (), dict(level=0.0)),
+}
+REFERENCE_KINDS = ("squdel", "constant", "step", "sines")
+DISTURBANCE_KINDS = ("paper", "constant", "step", "sines", "none")
+
+_SIM_KEYS = dict(t_end=10.0, dt=1e-3, mode="paper", method="dopri5", Ts=None, dtype="float64",
+                 clip=100.0, checkpoint=False, remat_step=True,
+                 forward_sensitivity_max=None, forward_sensitivity_width=None)  # fmt: skip
+_INITIAL_KEYS = dict(f=1.5, h=2.0, f_hat=0.0, h_hat=0.0, delta_hat=0.0, allow_outside_barrier=False)
+
+
+@dataclasses.dataclass(frozen=True)
+class Config:
+    """A validated configuration: the loop's pytrees, its static settings and the raw TOML."""
+
+    params: LoopParams
+    scenario: Scenario
+    settings: SimSettings
+    dtype: str
+    raw: dict
+
+
+def _check_keys(section: str, table: dict, allowed) -> None:
+    for k in table:
+        if k not in allowed:
+            raise ConfigError(
+                f"unknown key '{section}.{k}'; allowed keys in [{section}]: {', '.join(allowed)}"
+            )
+
+
+def number(section: str, key: str, x, *, positive=False, nonnegative=False) -> float:
+    """``x`` as a float, or ``ConfigError``: "'section.key' must be a finite number" (NaN and
+    infinities included), "must be > 0" (``positive``), "must be >= 0" (``nonnegative``). The
+    one wording of every number check of the configuration layer."""
+    if isinstance(x, bool) or not isinstance(x, (int, float)) or not math.isfinite(x):
+        raise ConfigError(f"'{section}.{key}' must be a finite number, got {x!r}")
+    if positive and x <= 0:
+        raise ConfigError(f"'{section}.{key}' must be > 0, got {x!r}")
+    if nonnegative and x < 0:
+        raise ConfigError(f"'{section}.{key}' must be >= 0, got {x!r}")
+    return float(x)
+
+
+def integer(section: str, key: str, x, low: int = 0) -> int:
+    """``x`` if it is an integer >= ``low``, else ``ConfigError`` "'section.key' must be an
+    integer >= low" (the one wording of every integer check, whatever the bound)."""
+    if isinstance(x, bool) or not isinstance(x, int) or x < low:
+        raise ConfigError(f"'{section}.{key}' must be an integer >= {low}, got {x!r}")
+    return x
+
+
+_number = number
+
+
+def _plant(section: str, table: dict, dtype, default: PlantParams | None) -> PlantParams:
+    _check_keys(section, table, ("set", "source", *PHYSICAL_NAMES))
+    if "set" in table:
+        source = table.get("source", "table")
+        if table["set"] not in (1, 2, 3, 4) or isinstance(table["set"], bool):
+            raise ConfigError(f"'{section}.set' must be 1, 2, 3 or 4, got {table['set']!r}")
+        if source not in ("table", "file"):
+            raise ConfigError(f"'{section}.source' must be 'table' or 'file', got {source!r}")
+        values = parameter_set(table["set"], source).as_dict()
+    elif "source" in table:
+        raise ConfigError(f"'{section}.source' needs '{section}.set'")
+    elif default is not None:
+        values = default.as_dict()
+    else:
+        missing = [n for n in PHYSICAL_NAMES if n not in table]
+        if missing:
+            raise ConfigError(
+                f"missing key '{section}.{missing[0]}': give all of {', '.join(PHYSICAL_NAMES)} "
+                f"or 'set = 1..4'"
+            )
+        values = {}
+    for n in PHYSICAL_NAMES:
+        if n in table:
+            values[n] = _number(section, n, table[n])
+    P = PlantParams.create(dtype=dtype, **values)
+    try:
+        check_plant(P, section)
+    except ValueError as err:
+        raise ConfigError(str(err)) from None
+    return P
+
+
+def _signal(section: str, table: dict, kinds, dtype):
+    if "kind" not in table:
+        raise ConfigError(f"missing key '{section}.kind' (one of {', '.join(kinds)})")
+    kind = table["kind"]
+    if kind not in kinds:
+        raise ConfigError(f"'{section}.kind' must be one of {', '.join(kinds)}, got {kind!r}")
+    cls, required, optional = SIGNALS[kind]
+    _check_keys(section, table, ("kind", *required, *optional))
+    for k in required:
+        if k not in table:
+            raise ConfigError(f"missing key '{section}.{k}' for kind = '{kind}'")
+    args = dict(optional, **{k: v for k, v in table.items() if k != "kind"})
+    for k, v in args.items():
+        if isinstance(v, list):
+            for x in v:
+                _number(section, k, x)
+        elif v is not None:
+            _number(section, k, v)
+    try:
+        return cls.create(**args, dtype=dtype)
+    except ValueError as err:
+        raise ConfigError(f"[{section}]: {err}") from None
+
+
+def parse_config(raw: dict) -> Config:
+    """Validate a TOML mapping and build the loop's pytrees (see the module docstring)."""
+    for s, table in raw.items():
+        if s not in SECTIONS:
+            raise ConfigError(f"unknown section [{s}]; allowed sections: {', '.join(SECTIONS)}")
+        if not isinstance(table, dict):
+            raise ConfigError(f"'{s}' must be a table (a [{s}] section), got {table!r}")
+    for s in ("plant", "reference", "disturbance"):
+        if s not in raw:
+            raise ConfigError(f"missing section [{s}]")
+    sim = dict(raw.get("simulation", {}))
+    _check_keys("simulation", sim, tuple(_SIM_KEYS))
+    sim = dict(_SIM_KEYS, **sim)
+    if sim["dtype"] not in ("float32", "float64"):
+        raise ConfigError(
+            f"'simulation.dtype' must be 'float32' or 'float64', got {sim['dtype']!r}"
+        )
+    if sim["dtype"] == "float64" and not jax.config.jax_enable_x64:
+        raise ConfigError(
+            "'simulation.dtype' is float64 but JAX runs in float32: call "
+            "jax.config.update('jax_enable_x64', True) first (the CLI does), or set dtype = 'float32'"
+        )
+    dtype = jnp.dtype(sim["dtype"])
+    for k, allowed in (("mode", MODES), ("method", tuple(TABLEAUX))):
+        if not isinstance(sim[k], str) or sim[k] not in allowed:
+            raise ConfigError(
+                f"'simulation.{k}' must be one of {', '.join(allowed)}, got {sim[k]!r}"
+            )
+    for k in ("t_end", "dt", "clip"):
+        _number("simulation", k, sim[k], positive=True)
+    if sim["Ts"] is not None:
+        _number("simulation", "Ts", sim["Ts"], positive=True)
+    for k in ("checkpoint", "remat_step"):
+        if not isinstance(sim[k], bool):
+            raise ConfigError(f"'simulation.{k}' must be true or false, got {sim[k]!r}")
+    try:
+        settings = SimSettings(
+            t_end=float(sim["t_end"]), dt=float(sim["dt"]), mode=sim["mode"], method=sim["method"],
+            Ts=None if sim["Ts"] is None else float(sim["Ts"]), clip=float(sim["clip"]),
+            checkpoint=sim["checkpoint"], remat_step=sim["remat_step"],
+            forward_sensitivity_max=sim["forward_sensitivity_max"],
+            forward_sensitivity_width=sim["forward_sensitivity_width"],
+        )  # fmt: skip
+    except ValueError as err:
+        raise ConfigError(str(err)) from None
+
+    plant = _plant("plant", raw["plant"], dtype, None)
+    model = _plant("model", raw["model"], dtype, plant) if "model" in raw else plant
+
+    obs = dict(raw.get("observer", {}))
+    _check_keys("observer", obs, ("theta", "l_o", "k_o", "K3"))
+    if "k_o" in obs and "K3" in obs:
+        raise ConfigError("give either 'observer.k_o' or 'observer.K3', not both")
+    theta = _number("observer", "theta", obs.get("theta", 8.8), positive=True)
+    l_o = _number("observer", "l_o", obs.get("l_o", 10.2), positive=True)
+    K3 = _number("observer", "K3", obs.get("K3", 200.0), positive=True)
+    k_o = _number("observer", "k_o", obs["k_o"]) if "k_o" in obs else k_o_for_K3(theta, l_o, K3)
+    observer = ObserverGains.create(theta, l_o, k_o, dtype=dtype)
+    try:
+        check_observer(observer)
+    except ValueError as err:
+        raise ConfigError(str(err)) from None
+
+    ctl = dict(raw.get("controller", {}))
+    _check_keys("controller", ctl, ("kind", "feedback", *GAIN_NAMES))
+    kind = ctl.pop("kind", "blf")
+    if kind not in CONTROLLER_KINDS:
+        raise ConfigError(
+            f"'controller.kind' must be one of {', '.join(CONTROLLER_KINDS)}, got {kind!r}"
+        )
+    feedback = ctl.pop("feedback", "measured")
+    if feedback not in FEEDBACKS:
+        raise ConfigError(
+            f"'controller.feedback' must be one of {', '.join(FEEDBACKS)}, got {feedback!r}"
+        )
+    # the domain of every gain (check_controller's), worded as every other number check: l, L1,
+    # L2 > 0 (a barrier and saturation levels), the others >= 0
+    gains = {k: _number("controller", k, v, positive=k in ("l", "L1", "L2"), nonnegative=True)
+             for k, v in ctl.items()}  # fmt: skip
+    controller = ControllerGains.create(kind, feedback, dtype=dtype, **gains)
+    try:
+        check_controller(controller)
+    except ValueError as err:
+        raise ConfigError(str(err)) from None
+
+    reference = _signal("reference", raw["reference"], REFERENCE_KINDS, dtype)
+    disturbance = _signal("disturbance", raw["disturbance"], DISTURBANCE_KINDS, dtype)
+
+    ini = dict(raw.get("initial", {}))
+    _check_keys("initial", ini, tuple(_INITIAL_KEYS))
+    ini = dict(_INITIAL_KEYS, **ini)
+    if not isinstance(ini["allow_outside_barrier"], bool):
+        raise ConfigError(
+            "'initial.allow_outside_barrier' must be true or false, "
+            f"got {ini['allow_outside_barrier']!r}"
+        )
+    for k in ("f", "h", "f_hat", "h_hat", "delta_hat"):
+        _number("initial", k, ini[k])
+    scenario = Scenario.create(reference, disturbance, ini["f"], ini["h"], ini["f_hat"],
+                               ini["h_hat"], ini["delta_hat"], dtype=dtype)  # fmt: skip
+    if kind.startswith("blf") and not ini["allow_outside_barrier"]:
+        f_seen = ini["f_hat"] if feedback == "estimate" else ini["f"]
+        e0 = f_seen - float(reference.value(0.0))
+        l = float(controller.l)
+        if not abs(e0) < l:
+            raise ConfigError(
+                f"e(0) = {e0:.6g} is outside (-l, l) = (-{l}, {l}), where the barrier guarantee "
+                "does not hold (Assumption 4): change initial.f or controller.l, or set "
+                "initial.allow_outside_barrier = true to run it anyway"
+            )
+    params = LoopParams(plant=plant, model=model, observer=observer, controller=controller)
+    return Config(params=params, scenario=scenario, settings=settings, dtype=sim["dtype"], raw=raw)
+
+
+def split_config(raw: dict, section: str, allowed, what: str) -> tuple[Config, dict]:
+    """A simulate configuration plus one extra section (``[sweep]``, ``[tune]``): the parsed
+    ``Config`` of every other section and the extra section's table, whose keys must be among
+    ``allowed`` (``what`` names the kind of config in the error)."""
+    raw = dict(raw)
+    if section not in raw:
+        raise ConfigError(f"missing section [{section}] ({what} is a simulate config plus it)")
+    table = dict(raw.pop(section))
+    for k in table:
+        if k not in allowed:
+            raise ConfigError(f"unknown key '{section}.{k}'; allowed: {', '.join(allowed)}")
+    return parse_config(raw), table
+
+
+def read_toml(path: str | pathlib.Path) -> dict:
+    """The TOML mapping of a file (``ConfigError`` if it is missing or not valid TOML)."""
+    path = pathlib.Path(path)
+    try:
+        return tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise ConfigError(f"config file not found: {path}") from None
+    except tomllib.TOMLDecodeError as err:
+        raise ConfigError(f"{path} is not valid TOML: {err}") from None
+
+
+def load_config(path: str | pathlib.Path) -> Config:
+    """Read and validate a TOML file (``ConfigError`` on anything wrong, naming the key)."""
+    return parse_config(read_toml(path))

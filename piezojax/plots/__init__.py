@@ -1,0 +1,1 @@
+"""Figures: one module per job. matplotlib is imported only here."""
