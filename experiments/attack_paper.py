@@ -14,7 +14,7 @@ import argparse
 import json
 import pathlib
 
-from piezojax.cli import app as cli
+from piezojax import cli
 from piezojax.io import write_json  # noqa: E402
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]

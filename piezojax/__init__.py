@@ -114,6 +114,7 @@ __all__ += [
 ]  # fmt: skip
 
 # Sweeps, scenario families and the worst-case disturbance search (issue 5).
+from piezojax.sim.online import online_metrics  # noqa: E402
 from piezojax.studies.attack import (  # noqa: E402
     AttackSpec,
     KnotDisturbance,
@@ -130,7 +131,7 @@ from piezojax.studies.scenarios import (  # noqa: E402
     draw_batch,
     noise_sequence,
 )
-from piezojax.studies.sweep import SweepResult, SweepSpec, online_metrics, run_sweep  # noqa: E402
+from piezojax.studies.sweep import SweepResult, SweepSpec, run_sweep  # noqa: E402
 
 __all__ += [
     "AttackSpec", "CompositeDisturbance", "DisturbanceFamily", "Draw", "KnotDisturbance",

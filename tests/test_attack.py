@@ -13,7 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from piezojax.cli import app as cli
+from piezojax import cli
 from piezojax.studies.attack import (
     AttackSpec,
     KnotDisturbance,
@@ -126,7 +126,7 @@ def test_spacing_past_the_horizon_and_starts_that_cannot_fit_are_refused(loop):
     import tomllib
 
     from piezojax.cli.sweep import parse_attack_config
-    from piezojax.config.simulation import ConfigError
+    from piezojax.config.common import ConfigError
     from piezojax.studies.attack import check_attack
 
     def refused(extra):

@@ -15,7 +15,8 @@ import numpy as np
 import pytest
 
 import piezojax
-from piezojax.cli import app as cli
+from piezojax import cli
+from piezojax.cli import common as cli_common
 from piezojax.config.simulation import load_config
 from piezojax.sim.loop import SIGNAL_NAMES, SimulationDiverged, simulate
 from piezojax.sim.metrics import trajectory_metrics
@@ -268,10 +269,10 @@ def test_version_and_help():
 
 def test_load_enables_x64_for_a_float64_config(tmp_path, x64_disabled):
     cfg32 = paper_variant(tmp_path, "f32.toml", ('dtype = "float64"', 'dtype = "float32"'))
-    assert cli.load(cfg32).params.plant.A.dtype == np.float32
+    assert cli_common.load(cfg32).params.plant.A.dtype == np.float32
     assert not jax.config.jax_enable_x64  # a float32 config leaves JAX as it is
-    assert cli.peek_dtype(PAPER) == "float64"
-    assert cli.load(PAPER).params.plant.A.dtype == np.float64
+    assert cli_common.peek_dtype(PAPER) == "float64"
+    assert cli_common.load(PAPER).params.plant.A.dtype == np.float64
     assert jax.config.jax_enable_x64
 
 
@@ -297,18 +298,18 @@ def probe_command():
             raise raised[args.what]
         return int(args.what)
 
-    cli.subcommand("_probe", "test probe", cli.arg("what"))(probe)
+    cli_common.subcommand("_probe", "test probe", cli_common.arg("what"))(probe)
     try:
         yield
     finally:
-        del cli.SUBCOMMANDS["_probe"]
+        del cli_common.SUBCOMMANDS["_probe"]
 
 
 def test_subcommands_plug_in_as_one_function(probe_command):
     assert run("_probe", "0")[0] == 0
     assert run("_probe", "7")[0] == 7
     with pytest.raises(ValueError, match="twice"):
-        cli.subcommand("_probe", "again")(lambda args: 0)
+        cli_common.subcommand("_probe", "again")(lambda args: 0)
 
 
 @pytest.mark.parametrize(

@@ -10,8 +10,8 @@ import pathlib
 import numpy as np
 import pytest
 
-from piezojax.cli import app as cli
-from piezojax.config.simulation import ConfigError
+from piezojax import cli
+from piezojax.config.common import ConfigError
 from piezojax.identify.compare import information_criteria, load_compare_config
 from piezojax.identify.engine import Record, predict
 from piezojax.identify.models import DISPLACEMENT

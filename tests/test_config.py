@@ -11,7 +11,8 @@ import jax
 import numpy as np
 import pytest
 
-from piezojax.config.simulation import ConfigError, load_config, parse_config
+from piezojax.config.common import ConfigError
+from piezojax.config.simulation import load_config, parse_config
 from piezojax.models.observer import observer_gain
 from piezojax.models.params import PHYSICAL_NAMES, TABLE_I, force_coefficients
 

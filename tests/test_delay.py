@@ -24,7 +24,7 @@ from piezojax import (
     simulate,
     trajectory_metrics,
 )
-from piezojax.config.simulation import ConfigError
+from piezojax.config.common import ConfigError
 from piezojax.studies.scenarios import (
     PlantUncertainty,
     ScenarioDistribution,

@@ -34,7 +34,7 @@ def sweep_text(draws: int = 5) -> str:
 PROBE = r"""
 import sys
 from jax._src import xla_bridge
-from piezojax.cli import app as cli
+from piezojax import cli
 from piezojax.cli import sweep as cli_sweep
 
 def probe(args):  # stands in for jax.distributed.initialize: was the backend started before?

@@ -90,7 +90,7 @@ def test_memory_check_uses_the_fraction_and_names_the_remedy():
 LIMITED = r"""
 import contextlib, io, json, resource, sys
 resource.setrlimit(resource.RLIMIT_AS, (int(sys.argv[1]), int(sys.argv[1])))
-from piezojax.cli import app as cli
+from piezojax import cli
 out = {}
 for name, argv in json.loads(sys.argv[2]).items():
     err = io.StringIO()

@@ -9,7 +9,7 @@ import pathlib
 import numpy as np
 import pytest
 
-from piezojax.cli import app as cli
+from piezojax import cli
 from piezojax.identify.engine import FitError, Record, predict
 from piezojax.identify.models import FORCE, force_combinations
 from piezojax.identify.records import check_time_base, load_record

@@ -13,7 +13,7 @@ import pytest
 from test_cli import SHORT, assert_one_error_line, paper_variant, run
 
 from piezojax import io
-from piezojax.cli import app as cli
+from piezojax.cli import common as cli_common
 from piezojax.io import MARKER, STAGING_SUFFIX, OutputDir, OutputExistsError, check_output_target
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
@@ -211,7 +211,7 @@ def test_ctrl_c_exits_130_and_leaves_nothing(tmp_path, command, moment):
         return any((s / "trajectory.csv").exists() for s in staged)
 
     rc, err = _interrupt_when(cmd, tmp_path, ready)
-    assert rc == cli.EXIT_INTERRUPTED, err
+    assert rc == cli_common.EXIT_INTERRUPTED, err
     assert err.strip().splitlines() == ["piezojax: error: interrupted"], err
     assert not (tmp_path / "out").exists()
     assert leftovers(tmp_path) == []

@@ -10,7 +10,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from piezojax.config.simulation import ConfigError, load_config
+from piezojax.config.common import ConfigError
+from piezojax.config.simulation import load_config
 from piezojax.models.params import PHYSICAL_NAMES, TABLE_I
 from piezojax.models.signals import PaperDisturbance
 from piezojax.studies.scenarios import (

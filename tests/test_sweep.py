@@ -20,9 +20,8 @@ import numpy as np
 import pytest
 from rounding import rounding_rtol
 
-from piezojax import simulate, trajectory_metrics
-from piezojax.cli import app as cli
-from piezojax.config.simulation import ConfigError
+from piezojax import cli, simulate, trajectory_metrics
+from piezojax.config.common import ConfigError
 from piezojax.studies.scenarios import (
     DisturbanceFamily,
     PlantUncertainty,

@@ -15,7 +15,8 @@ import pytest
 from rounding import derivative_atol, rounding_rtol
 
 from piezojax.cli.app import main
-from piezojax.config.simulation import ConfigError, load_config
+from piezojax.config.common import ConfigError
+from piezojax.config.simulation import load_config
 from piezojax.models.controllers import check_controller
 from piezojax.models.observer import check_observer, error_eigenvalues
 from piezojax.sim.loop import simulate

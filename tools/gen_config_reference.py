@@ -6,7 +6,7 @@ module-level key tables (``config._SIM_KEYS``, ``config._INITIAL_KEYS``, ``confi
 the dataclasses the keys fill (``SweepSpec``, ``TuneSpec``, ``Objective``, ``AttackSpec``,
 ``FitOptions``, ``ParamSpec``, ``DisturbanceFamily``, ...), the defaults a minimal configuration
 parses to, the fit models' parameter specs (``id_models.MODELS``) and the CLI's registry of
-subcommands (``cli.SUBCOMMANDS``). Where a check lists its allowed keys only inline, the list is
+subcommands (``cli_common.SUBCOMMANDS``). Where a check lists its allowed keys only inline, the list is
 read from the error the code raises for an unknown key, so it is still the code's list.
 
 What is written here by hand is the one-line meaning of each key (``MEANING`` below). A key the
@@ -306,7 +306,7 @@ class GeneratorError(RuntimeError):
 def _allowed_from_error(call, what: str) -> tuple[str, ...]:
     """The keys a check lists when it meets the unknown key ``PROBE``: the code's own list
     where it is written inline rather than as a module-level table."""
-    from piezojax.config.simulation import ConfigError
+    from piezojax.config.common import ConfigError
 
     try:
         call()
@@ -662,7 +662,6 @@ def tune_sections() -> list[str]:
 
 
 def attack_sections() -> list[str]:
-    from piezojax.cli import app as cli  # noqa: F401  (first: importing cli_sweep alone is circular)
     from piezojax.cli.sweep import parse_attack_config
     from piezojax.studies.attack import AttackSpec
 
@@ -773,19 +772,20 @@ def compare_sections() -> list[str]:
 
 
 def cli_sections() -> list[str]:
-    from piezojax.cli import app as cli
+    from piezojax.cli import app  # noqa: F401  (registers every subcommand)
+    from piezojax.cli import common as cli_common
 
     out = [
         "## Command line",
         "",
         "`piezojax COMMAND ...` (or `python -m piezojax`). Exit codes: "
-        f"{cli.EXIT_OK} success, {cli.EXIT_DIVERGED} the run failed (a simulation diverged, a "
-        f"fit did not converge), {cli.EXIT_USAGE} bad input (one line `piezojax: error: ...` "
-        f"saying what is wrong and how to fix it), {cli.EXIT_INTERRUPTED} interrupted (Ctrl-C; "
+        f"{cli_common.EXIT_OK} success, {cli_common.EXIT_DIVERGED} the run failed (a simulation diverged, a "
+        f"fit did not converge), {cli_common.EXIT_USAGE} bad input (one line `piezojax: error: ...` "
+        f"saying what is wrong and how to fix it), {cli_common.EXIT_INTERRUPTED} interrupted (Ctrl-C; "
         "no `--out` is left behind).",
         "",
     ]
-    for name, sub in cli.SUBCOMMANDS.items():
+    for name, sub in cli_common.SUBCOMMANDS.items():
         args = []
         for a in sub.arguments:
             kw = a.kwargs

@@ -21,7 +21,7 @@ import pathlib
 import jax
 
 from piezojax import __version__
-from piezojax.cli.app import EXIT_OK, FORCE, OUT, arg, output_dir, path_arg, subcommand
+from piezojax.cli.common import EXIT_OK, FORCE, OUT, arg, output_dir, path_arg, subcommand
 from piezojax.config.fit import peek_fit_dtype
 from piezojax.identify.compare import (
     compare_models,

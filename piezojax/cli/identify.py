@@ -27,7 +27,7 @@ import jax
 import numpy as np
 
 from piezojax import __version__
-from piezojax.cli.app import (
+from piezojax.cli.common import (
     CONFIG,
     EXIT_OK,
     FORCE,
@@ -38,8 +38,8 @@ from piezojax.cli.app import (
     path_arg,
     subcommand,
 )
+from piezojax.config.common import ConfigError
 from piezojax.config.fit import load_fit_config, peek_fit_dtype
-from piezojax.config.simulation import ConfigError
 from piezojax.identify.engine import fit, predict
 from piezojax.identify.models import get_model
 from piezojax.identify.records import load_record, unit_factor

@@ -18,28 +18,28 @@ import argparse
 import dataclasses
 import pathlib
 import sys
-import tomllib
 
 import jax
 import numpy as np
 
 from piezojax import __version__
-from piezojax.cli.app import (
+from piezojax.cli.common import (
     CONFIG,
     EXIT_OK,
     FORCE,
+    NO_PROGRESS,
     OUT,
     arg,
+    copy_config,
     output_dir,
-    peek_dtype,
+    read_raw,
     subcommand,
 )
-from piezojax.config.simulation import ConfigError
-from piezojax.io import write_bytes, write_csv, write_json
+from piezojax.config.common import ConfigError
+from piezojax.io import write_csv, write_json
 
 LIMIT = arg("--limit", type=int, default=None, metavar="N",
             help="evaluate only the first N scenarios (a quick look at a large sweep)")  # fmt: skip
-NO_PROGRESS = arg("--no-progress", action="store_true", help="no progress bar")
 DISTRIBUTED = arg("--distributed", action="store_true",
                   help="call jax.distributed.initialize() first (run the same command on every "
                   "host; Slurm/Open MPI/TPU are detected, else give --coordinator, "
@@ -80,25 +80,6 @@ def _initialize_distributed(args: argparse.Namespace) -> None:
         ) from None
 
 
-def _read_raw(path: pathlib.Path) -> tuple[dict, bytes]:
-    path = pathlib.Path(path)
-    if peek_dtype(path) == "float64" and not jax.config.jax_enable_x64:
-        jax.config.update("jax_enable_x64", True)
-    try:
-        source = path.read_bytes()
-    except FileNotFoundError:
-        raise ConfigError(f"config file not found: {path}") from None
-    try:
-        raw = tomllib.loads(source.decode())
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as err:
-        raise ConfigError(f"{path} is not valid TOML: {err}") from None
-    return raw, source
-
-
-def _copy_config(out: pathlib.Path, source: bytes) -> None:
-    write_bytes(out / "config.toml", source)
-
-
 @subcommand("sweep", "Monte Carlo / grid robustness sweep from a TOML config", CONFIG, OUT,
             FORCE, LIMIT, NO_PROGRESS, DISTRIBUTED, COORDINATOR, NUM_PROCESSES,
             PROCESS_ID)  # fmt: skip
@@ -119,7 +100,7 @@ def run_sweep_command(args: argparse.Namespace) -> int:
     )
 
     _initialize_distributed(args)  # first: parsing the config starts JAX's backend
-    raw, source = _read_raw(args.config)
+    raw, source = read_raw(args.config)
     config, spec = parse_sweep_config(raw)
     if args.limit is not None and args.limit < 1:
         raise ConfigError(f"--limit must be >= 1, got {args.limit}")
@@ -139,7 +120,7 @@ def run_sweep_command(args: argparse.Namespace) -> int:
     cols = {k: np.asarray(v, dtype=float) for k, v in result.columns.items()}
     write_csv(out / "sweep.csv", cols, precision=12)
     write_json(out / "summary.json", summary)
-    _copy_config(out, source)
+    copy_config(out, source)
 
     l = float(config.params.controller.l)
     sweep_plots.plot_probability_map(probability_map(result), spec.axes, out / "p_barrier.png",
@@ -229,7 +210,7 @@ def run_attack_command(args: argparse.Namespace) -> int:
     from piezojax.plots import sweep as sweep_plots
     from piezojax.studies.attack import bisect, gradient_attack, random_search, simulate_knots
 
-    raw, source = _read_raw(args.config)
+    raw, source = read_raw(args.config)
     config, spec, do_random = parse_attack_config(raw)
     staged = output_dir(args, args.config)
     p, sc, s = config.params, config.scenario, config.settings
@@ -270,7 +251,7 @@ def run_attack_command(args: argparse.Namespace) -> int:
     summary["worst"] = dict(bound=worst["bound"], best_ratio=worst["best_ratio"],
                             knots=worst["best_knots"].tolist(), spacing=spec.spacing)  # fmt: skip
     write_json(out / "attack.json", summary)
-    _copy_config(out, source)
+    copy_config(out, source)
     sweep_plots.plot_attack(sig, l, worst["bound"], worst["rate_bound"], out / "worst.png")
     hist = [dict(r, method="attack") for r in res_a["history"]]
     if res_r is not None:

@@ -19,8 +19,18 @@ import jax
 import numpy as np
 
 from piezojax import __version__
-from piezojax.cli.app import CONFIG, EXIT_OK, FORCE, OUT, output_dir, subcommand, warn
-from piezojax.cli.sweep import NO_PROGRESS, _copy_config, _read_raw
+from piezojax.cli.common import (
+    CONFIG,
+    EXIT_OK,
+    FORCE,
+    NO_PROGRESS,
+    OUT,
+    copy_config,
+    output_dir,
+    read_raw,
+    subcommand,
+    warn,
+)
 from piezojax.io import write_json, write_text
 
 
@@ -58,7 +68,7 @@ def run_tune_command(args: argparse.Namespace) -> int:
         tune,
     )
 
-    raw, source = _read_raw(args.config)
+    raw, source = read_raw(args.config)
     config, spec, _ = parse_tune_config(raw)
     staged = output_dir(args, args.config)
     s = config.settings
@@ -97,7 +107,7 @@ def run_tune_command(args: argparse.Namespace) -> int:
     )  # fmt: skip
     write_text(out / "tuned.toml", text)
     write_json(out / "tune.json", report)
-    _copy_config(out, source)
+    copy_config(out, source)
 
     name = args.config.stem
     tune_plots.plot_learning_curve(result.history, out / "learning_curve.png",

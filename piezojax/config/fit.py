@@ -32,7 +32,7 @@ import pathlib
 import tomllib
 from typing import Any
 
-from piezojax.config.simulation import ConfigError
+from piezojax.config.common import ConfigError
 from piezojax.identify.engine import INPUT_SAMPLINGS, FitError, FitOptions, Model, ParamSpec
 from piezojax.identify.models import MODELS
 from piezojax.sim.integrate import TABLEAUX

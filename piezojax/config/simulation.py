@@ -14,14 +14,13 @@ Unknown keys and missing required keys raise ``ConfigError`` naming the key.
 from __future__ import annotations
 
 import dataclasses
-import math
 import pathlib
-import tomllib
 from typing import Any
 
 import jax
 import jax.numpy as jnp
 
+from piezojax.config.common import ConfigError, check_keys, number, read_toml
 from piezojax.models.controllers import (
     CONTROLLER_KINDS,
     FEEDBACKS,
@@ -34,11 +33,6 @@ from piezojax.models.params import PHYSICAL_NAMES, PlantParams, check_plant, par
 from piezojax.models.signals import Constant, PaperDisturbance, Squdel, Step, SumOfSines
 from piezojax.sim.integrate import TABLEAUX
 from piezojax.sim.loop import MODES, LoopParams, Scenario, SimSettings
-
-
-class ConfigError(ValueError):
-    """A configuration that cannot be run; the message names the key and says how to fix it."""
-
 
 SECTIONS = ("plant", "model", "observer", "controller", "reference", "disturbance", "initial",
             "simulation")  # fmt: skip
@@ -72,40 +66,8 @@ class Config:
     raw: dict
 
 
-def _check_keys(section: str, table: dict, allowed) -> None:
-    for k in table:
-        if k not in allowed:
-            raise ConfigError(
-                f"unknown key '{section}.{k}'; allowed keys in [{section}]: {', '.join(allowed)}"
-            )
-
-
-def number(section: str, key: str, x, *, positive=False, nonnegative=False) -> float:
-    """``x`` as a float, or ``ConfigError``: "'section.key' must be a finite number" (NaN and
-    infinities included), "must be > 0" (``positive``), "must be >= 0" (``nonnegative``). The
-    one wording of every number check of the configuration layer."""
-    if isinstance(x, bool) or not isinstance(x, (int, float)) or not math.isfinite(x):
-        raise ConfigError(f"'{section}.{key}' must be a finite number, got {x!r}")
-    if positive and x <= 0:
-        raise ConfigError(f"'{section}.{key}' must be > 0, got {x!r}")
-    if nonnegative and x < 0:
-        raise ConfigError(f"'{section}.{key}' must be >= 0, got {x!r}")
-    return float(x)
-
-
-def integer(section: str, key: str, x, low: int = 0) -> int:
-    """``x`` if it is an integer >= ``low``, else ``ConfigError`` "'section.key' must be an
-    integer >= low" (the one wording of every integer check, whatever the bound)."""
-    if isinstance(x, bool) or not isinstance(x, int) or x < low:
-        raise ConfigError(f"'{section}.{key}' must be an integer >= {low}, got {x!r}")
-    return x
-
-
-_number = number
-
-
 def _plant(section: str, table: dict, dtype, default: PlantParams | None) -> PlantParams:
-    _check_keys(section, table, ("set", "source", *PHYSICAL_NAMES))
+    check_keys(section, table, ("set", "source", *PHYSICAL_NAMES))
     if "set" in table:
         source = table.get("source", "table")
         if table["set"] not in (1, 2, 3, 4) or isinstance(table["set"], bool):
@@ -127,7 +89,7 @@ def _plant(section: str, table: dict, dtype, default: PlantParams | None) -> Pla
         values = {}
     for n in PHYSICAL_NAMES:
         if n in table:
-            values[n] = _number(section, n, table[n])
+            values[n] = number(section, n, table[n])
     P = PlantParams.create(dtype=dtype, **values)
     try:
         check_plant(P, section)
@@ -143,7 +105,7 @@ def _signal(section: str, table: dict, kinds, dtype):
     if kind not in kinds:
         raise ConfigError(f"'{section}.kind' must be one of {', '.join(kinds)}, got {kind!r}")
     cls, required, optional = SIGNALS[kind]
-    _check_keys(section, table, ("kind", *required, *optional))
+    check_keys(section, table, ("kind", *required, *optional))
     for k in required:
         if k not in table:
             raise ConfigError(f"missing key '{section}.{k}' for kind = '{kind}'")
@@ -151,9 +113,9 @@ def _signal(section: str, table: dict, kinds, dtype):
     for k, v in args.items():
         if isinstance(v, list):
             for x in v:
-                _number(section, k, x)
+                number(section, k, x)
         elif v is not None:
-            _number(section, k, v)
+            number(section, k, v)
     try:
         return cls.create(**args, dtype=dtype)
     except ValueError as err:
@@ -171,7 +133,7 @@ def parse_config(raw: dict) -> Config:
         if s not in raw:
             raise ConfigError(f"missing section [{s}]")
     sim = dict(raw.get("simulation", {}))
-    _check_keys("simulation", sim, tuple(_SIM_KEYS))
+    check_keys("simulation", sim, tuple(_SIM_KEYS))
     sim = dict(_SIM_KEYS, **sim)
     if sim["dtype"] not in ("float32", "float64"):
         raise ConfigError(
@@ -189,9 +151,9 @@ def parse_config(raw: dict) -> Config:
                 f"'simulation.{k}' must be one of {', '.join(allowed)}, got {sim[k]!r}"
             )
     for k in ("t_end", "dt", "clip"):
-        _number("simulation", k, sim[k], positive=True)
+        number("simulation", k, sim[k], positive=True)
     if sim["Ts"] is not None:
-        _number("simulation", "Ts", sim["Ts"], positive=True)
+        number("simulation", "Ts", sim["Ts"], positive=True)
     for k in ("checkpoint", "remat_step"):
         if not isinstance(sim[k], bool):
             raise ConfigError(f"'simulation.{k}' must be true or false, got {sim[k]!r}")
@@ -210,13 +172,13 @@ def parse_config(raw: dict) -> Config:
     model = _plant("model", raw["model"], dtype, plant) if "model" in raw else plant
 
     obs = dict(raw.get("observer", {}))
-    _check_keys("observer", obs, ("theta", "l_o", "k_o", "K3"))
+    check_keys("observer", obs, ("theta", "l_o", "k_o", "K3"))
     if "k_o" in obs and "K3" in obs:
         raise ConfigError("give either 'observer.k_o' or 'observer.K3', not both")
-    theta = _number("observer", "theta", obs.get("theta", 8.8), positive=True)
-    l_o = _number("observer", "l_o", obs.get("l_o", 10.2), positive=True)
-    K3 = _number("observer", "K3", obs.get("K3", 200.0), positive=True)
-    k_o = _number("observer", "k_o", obs["k_o"]) if "k_o" in obs else k_o_for_K3(theta, l_o, K3)
+    theta = number("observer", "theta", obs.get("theta", 8.8), positive=True)
+    l_o = number("observer", "l_o", obs.get("l_o", 10.2), positive=True)
+    K3 = number("observer", "K3", obs.get("K3", 200.0), positive=True)
+    k_o = number("observer", "k_o", obs["k_o"]) if "k_o" in obs else k_o_for_K3(theta, l_o, K3)
     observer = ObserverGains.create(theta, l_o, k_o, dtype=dtype)
     try:
         check_observer(observer)
@@ -224,7 +186,7 @@ def parse_config(raw: dict) -> Config:
         raise ConfigError(str(err)) from None
 
     ctl = dict(raw.get("controller", {}))
-    _check_keys("controller", ctl, ("kind", "feedback", *GAIN_NAMES))
+    check_keys("controller", ctl, ("kind", "feedback", *GAIN_NAMES))
     kind = ctl.pop("kind", "blf")
     if kind not in CONTROLLER_KINDS:
         raise ConfigError(
@@ -237,7 +199,7 @@ def parse_config(raw: dict) -> Config:
         )
     # the domain of every gain (check_controller's), worded as every other number check: l, L1,
     # L2 > 0 (a barrier and saturation levels), the others >= 0
-    gains = {k: _number("controller", k, v, positive=k in ("l", "L1", "L2"), nonnegative=True)
+    gains = {k: number("controller", k, v, positive=k in ("l", "L1", "L2"), nonnegative=True)
              for k, v in ctl.items()}  # fmt: skip
     controller = ControllerGains.create(kind, feedback, dtype=dtype, **gains)
     try:
@@ -249,7 +211,7 @@ def parse_config(raw: dict) -> Config:
     disturbance = _signal("disturbance", raw["disturbance"], DISTURBANCE_KINDS, dtype)
 
     ini = dict(raw.get("initial", {}))
-    _check_keys("initial", ini, tuple(_INITIAL_KEYS))
+    check_keys("initial", ini, tuple(_INITIAL_KEYS))
     ini = dict(_INITIAL_KEYS, **ini)
     if not isinstance(ini["allow_outside_barrier"], bool):
         raise ConfigError(
@@ -257,7 +219,7 @@ def parse_config(raw: dict) -> Config:
             f"got {ini['allow_outside_barrier']!r}"
         )
     for k in ("f", "h", "f_hat", "h_hat", "delta_hat"):
-        _number("initial", k, ini[k])
+        number("initial", k, ini[k])
     scenario = Scenario.create(reference, disturbance, ini["f"], ini["h"], ini["f_hat"],
                                ini["h_hat"], ini["delta_hat"], dtype=dtype)  # fmt: skip
     if kind.startswith("blf") and not ini["allow_outside_barrier"]:
@@ -286,17 +248,6 @@ def split_config(raw: dict, section: str, allowed, what: str) -> tuple[Config, d
         if k not in allowed:
             raise ConfigError(f"unknown key '{section}.{k}'; allowed: {', '.join(allowed)}")
     return parse_config(raw), table
-
-
-def read_toml(path: str | pathlib.Path) -> dict:
-    """The TOML mapping of a file (``ConfigError`` if it is missing or not valid TOML)."""
-    path = pathlib.Path(path)
-    try:
-        return tomllib.loads(path.read_text())
-    except FileNotFoundError:
-        raise ConfigError(f"config file not found: {path}") from None
-    except tomllib.TOMLDecodeError as err:
-        raise ConfigError(f"{path} is not valid TOML: {err}") from None
 
 
 def load_config(path: str | pathlib.Path) -> Config:

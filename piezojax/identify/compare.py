@@ -50,8 +50,8 @@ from typing import Any
 
 import numpy as np
 
+from piezojax.config.common import ConfigError
 from piezojax.config.fit import FitConfig, load_fit_config
-from piezojax.config.simulation import ConfigError
 from piezojax.identify.engine import Record, fit, predict
 
 _COMPARE_KEYS = ("configs", "labels", "test_start", "test_end", "data")

@@ -9,6 +9,7 @@ frequencies.
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 from jax import Array
 from jax.typing import ArrayLike
@@ -156,3 +157,9 @@ SIGNAL_KINDS = {
     "sines": SumOfSines,
     "paper": PaperDisturbance,
 }
+
+
+def measurement_noise(noise_key: Array, std: ArrayLike, n: ArrayLike, dtype=None) -> Array:
+    """The noise [mN] of sample ``n`` (held over step n): ``std * N(0, 1)`` from
+    ``fold_in(noise_key, n)``, independent of how the horizon is split into blocks or chunks."""
+    return std * jax.random.normal(jax.random.fold_in(noise_key, n), (), dtype)

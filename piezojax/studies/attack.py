@@ -39,7 +39,7 @@ from piezojax import limits
 from piezojax._pytree import pytree_dataclass, replace
 from piezojax.models.signals import SignalSum
 from piezojax.sim.loop import LoopParams, Scenario, SimSettings
-from piezojax.studies.sweep import online_metrics
+from piezojax.sim.online import online_metrics
 
 #: The objective's cap on |e|/l (bounded once broken; 1.5 keeps a gradient through the barrier).
 CAP = 1.5

@@ -42,6 +42,7 @@ from jax.typing import ArrayLike
 
 from piezojax._pytree import pytree_dataclass, replace
 from piezojax.models.params import PHYSICAL_NAMES, PUBLISHED_FILE, TABLE_I, PlantParams
+from piezojax.models.signals import measurement_noise
 from piezojax.sim.loop import LoopParams, Scenario
 
 FAMILIES = ("fixed", "paper", "sines", "pulses", "noise", "mixed")
@@ -444,12 +445,6 @@ def draw_bytes(dist: ScenarioDistribution, params: LoopParams, scenario: Scenari
                    for x in jax.tree.leaves(shapes)))  # fmt: skip
 
 
-def measurement_noise(noise_key: Array, std: ArrayLike, n: ArrayLike, dtype=None) -> Array:
-    """The noise [mN] of sample ``n`` (held over step n): ``std * N(0, 1)`` from
-    ``fold_in(noise_key, n)``, independent of how the horizon is split into blocks or chunks."""
-    return std * jax.random.normal(jax.random.fold_in(noise_key, n), (), dtype)
-
-
 def noise_sequence(d: Draw, n_samples: int) -> Array:
     """The whole noise sequence of a draw, shape ``(n_samples,)``: the ``noise`` argument of
     ``simulate`` that reproduces what the sweep engine computed online."""
@@ -495,7 +490,7 @@ def distribution_from_table(table: dict, where: str = "scenarios") -> ScenarioDi
     uncertainty = 0.2         # ±20 % uniform on each parameter in `names`
     sets = [1, 2, 3, 4]       # Table I sets drawn uniformly (default: the config's plant)
     """
-    from piezojax.config.simulation import ConfigError
+    from piezojax.config.common import ConfigError
 
     table = dict(table)
     allowed = ("noise_std", "initial_error", "delay_max", "disturbance", "plant")

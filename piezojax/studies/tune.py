@@ -72,8 +72,8 @@ from jax import Array
 from piezojax import limits
 from piezojax._pytree import replace
 from piezojax.sim.loop import LoopParams, Scenario, SimSettings
+from piezojax.sim.online import online_metrics
 from piezojax.studies.scenarios import Draw, ScenarioDistribution, draw_keyed
-from piezojax.studies.sweep import online_metrics
 
 #: Every tunable gain, in the order the map computes them (later bounds depend on earlier gains).
 ORDER = ("theta", "l_o", "k_o", "l", "k1", "k2", "L1", "M1", "L2", "M2", "k_p", "k_i", "beta",
@@ -760,7 +760,8 @@ def parse_tune_config(raw: dict):
 
     Returns ``(config, spec, extras)`` with ``extras`` the ``random_search`` table.
     """
-    from piezojax.config.simulation import ConfigError, integer, number, split_config
+    from piezojax.config.common import ConfigError, integer, number
+    from piezojax.config.simulation import split_config
     from piezojax.studies.scenarios import distribution_from_table
 
     config, tt = split_config(raw, "tune", _TUNE_KEYS, "a tuning config")
@@ -846,7 +847,7 @@ def parse_tune_config(raw: dict):
 
 def load_tune_config(path):
     """``parse_tune_config`` of a TOML file (``ConfigError`` on anything wrong)."""
-    from piezojax.config.simulation import read_toml
+    from piezojax.config.common import read_toml
 
     return parse_tune_config(read_toml(path))
 

@@ -1,0 +1,172 @@
+"""What every subcommand shares: the registry (``@subcommand``, ``arg``), the shared arguments
+(``CONFIG``, ``OUT``, ``FORCE``, ``NO_PROGRESS``), the exit codes, one-line errors and warnings,
+loading a configuration (float64 enabled first when it asks) and the staged output directory."""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import dataclasses
+import pathlib
+import sys
+import tomllib
+import warnings
+from collections.abc import Callable, Iterator
+from typing import Any
+
+import jax
+
+from piezojax import __version__
+from piezojax.config.common import ConfigError
+from piezojax.config.simulation import Config, load_config
+from piezojax.io import OutputDir, closing, write_bytes
+
+PROG = "piezojax"
+
+#: Exit codes.
+EXIT_OK, EXIT_DIVERGED, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
+
+
+# --------------------------------------------------------------------------------------------
+# The registry of subcommands
+
+
+@dataclasses.dataclass(frozen=True)
+class Argument:
+    """One ``add_argument`` call, kept as data so that subcommands can share arguments."""
+
+    flags: tuple[str, ...]
+    kwargs: dict[str, Any]
+
+
+def arg(*flags: str, **kwargs: Any) -> Argument:
+    """An argument spec: the same signature as ``argparse.ArgumentParser.add_argument``."""
+    return Argument(flags, kwargs)
+
+
+@dataclasses.dataclass(frozen=True)
+class Subcommand:
+    """A registered subcommand: its name, one-line help, arguments and function."""
+
+    name: str
+    help: str
+    arguments: tuple[Argument, ...]
+    run: Callable[[argparse.Namespace], int]
+
+
+SUBCOMMANDS: dict[str, Subcommand] = {}
+
+
+def subcommand(name: str, help: str, *arguments: Argument):
+    """Register ``run(args) -> int`` as ``piezojax <name>`` (the function's docstring is the
+    subcommand's ``--help`` description)."""
+
+    def register(run: Callable[[argparse.Namespace], int]):
+        if name in SUBCOMMANDS:
+            raise ValueError(f"subcommand {name!r} registered twice")
+        SUBCOMMANDS[name] = Subcommand(name, help, tuple(arguments), run)
+        return run
+
+    return register
+
+
+def path_arg(text: str) -> pathlib.Path:
+    """An argparse ``type`` for paths that refuses the empty string (``Path("")`` is ``.``)."""
+    if not text.strip():
+        raise argparse.ArgumentTypeError("an empty path; give a file or directory name")
+    return pathlib.Path(text)
+
+
+CONFIG = arg("config", type=path_arg, metavar="CONFIG.toml", help="the TOML configuration")
+OUT = arg("--out", "-o", type=path_arg, required=True, metavar="DIR",
+          help="output directory, written when the run is complete (refused if it exists and "
+          "is not empty, unless --force)")  # fmt: skip
+FORCE = arg("--force", action="store_true",
+            help="replace an existing output directory that piezojax wrote (never another "
+            "directory, the current one or one that holds an input)")  # fmt: skip
+NO_PROGRESS = arg("--no-progress", action="store_true", help="no progress bar")
+
+
+def error(message: str) -> None:
+    """Print ``piezojax: error: <message>`` as one line on stderr (nothing once interrupted:
+    the worker's failure to write into a discarded directory is not news)."""
+    if closing():
+        return
+    print(f"{PROG}: error: {_one_line(message)}", file=sys.stderr)
+
+
+def warn(message: str) -> None:
+    """Print ``piezojax: warning: <message>`` as one line on stderr (nothing once interrupted)."""
+    if closing():
+        return
+    print(f"{PROG}: warning: {_one_line(message)}", file=sys.stderr)
+
+
+def _one_line(message: str) -> str:
+    return " ".join(str(message).split())
+
+
+@contextlib.contextmanager
+def reported_warnings() -> Iterator[None]:
+    """Print each distinct Python warning raised inside the block as one line on stderr, as it
+    is raised (so a warning from the configuration appears before the results it qualifies)."""
+    seen: set[str] = set()
+
+    def show(message, category, filename, lineno, file=None, line=None) -> None:
+        text = _one_line(str(message))
+        if text not in seen:
+            seen.add(text)
+            warn(text)
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("always")
+        warnings.showwarning = show
+        yield
+
+
+def peek_dtype(path: pathlib.Path) -> str:
+    """``[simulation] dtype`` of a TOML file without validating it (default "float64"; a file
+    that cannot be read is left to ``load_config`` to report)."""
+    try:
+        raw = tomllib.loads(pathlib.Path(path).read_text())
+    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError):
+        return "float64"
+    sim = raw.get("simulation", {})
+    dtype = sim.get("dtype", "float64") if isinstance(sim, dict) else "float64"
+    return dtype if isinstance(dtype, str) else "float64"
+
+
+def load(path: pathlib.Path) -> Config:
+    """Load a configuration, enabling float64 in JAX first when the file asks for it."""
+    if peek_dtype(path) == "float64" and not jax.config.jax_enable_x64:
+        jax.config.update("jax_enable_x64", True)
+    return load_config(path)
+
+
+def output_dir(args: argparse.Namespace, *inputs: pathlib.Path | None) -> OutputDir:
+    """The staged output directory of ``args.out`` (``args.force``), checked and created before
+    any work is done (``piezojax.io.OutputDir``): the run writes into it and commits it last."""
+    return OutputDir(args.out, force=args.force, inputs=[p for p in inputs if p is not None],
+                     note=f"command: {args.command}\npiezojax: {__version__}\n")  # fmt: skip
+
+
+def read_raw(path: pathlib.Path) -> tuple[dict, bytes]:
+    """The TOML mapping of a config file and its bytes (copied verbatim into the outputs),
+    enabling float64 in JAX first when the file asks for it."""
+    path = pathlib.Path(path)
+    if peek_dtype(path) == "float64" and not jax.config.jax_enable_x64:
+        jax.config.update("jax_enable_x64", True)
+    try:
+        source = path.read_bytes()
+    except FileNotFoundError:
+        raise ConfigError(f"config file not found: {path}") from None
+    try:
+        raw = tomllib.loads(source.decode())
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as err:
+        raise ConfigError(f"{path} is not valid TOML: {err}") from None
+    return raw, source
+
+
+def copy_config(out: pathlib.Path, source: bytes) -> None:
+    """``DIR/config.toml``: the input file, verbatim."""
+    write_bytes(out / "config.toml", source)

@@ -1,0 +1,78 @@
+"""``piezojax simulate CONFIG.toml --out DIR [--force]``: one closed-loop run. Writes
+``DIR/trajectory.csv`` (every signal of ``SIGNAL_NAMES``, t first), ``DIR/metrics.json``
+(``trajectory_metrics`` plus a ``run`` block), ``DIR/config.toml`` (the input file, verbatim) and
+the figures of ``piezojax.plots.simulation.plot_simulation``."""
+
+from __future__ import annotations
+
+import argparse
+import pathlib
+import time
+from typing import Any
+
+import jax
+import numpy as np
+
+from piezojax import __version__
+from piezojax.cli.common import CONFIG, EXIT_OK, FORCE, OUT, load, output_dir, subcommand
+from piezojax.io import write_bytes, write_csv, write_json
+from piezojax.sim.loop import SIGNAL_NAMES, simulate
+from piezojax.sim.metrics import trajectory_metrics
+
+
+def _scalar(x) -> Any:
+    return np.asarray(x).item()
+
+
+# --------------------------------------------------------------------------------------------
+# Subcommands
+
+
+@subcommand("simulate", "simulate one closed-loop run from a TOML config", CONFIG, OUT, FORCE)
+def run_simulate(args: argparse.Namespace) -> int:
+    """Simulate the closed loop described by CONFIG.toml and write into DIR: trajectory.csv
+    (every signal, t first), metrics.json (figures of merit and a run block), config.toml (a
+    verbatim copy of the input) and PNG figures."""
+    from piezojax.plots import (
+        simulation as plots,  # matplotlib is imported only by the subcommands that draw
+    )
+
+    config = load(args.config)
+    source = pathlib.Path(args.config).read_bytes()  # copied verbatim into DIR/config.toml
+    staged = output_dir(args, args.config)
+    s = config.settings
+    start = time.perf_counter()
+    traj = simulate(config.params, config.scenario, s)
+    signals = {k: np.asarray(traj.signals[k]) for k in SIGNAL_NAMES if k in traj.signals}
+    wall = time.perf_counter() - start
+    ctl = config.params.controller
+    metrics = {k: _scalar(v) for k, v in trajectory_metrics(traj, ctl.l).items()}
+
+    out = staged.path
+    write_csv(out / "trajectory.csv", signals)
+    run = dict(
+        command="simulate", config=str(args.config), mode=s.mode, method=s.method, dt=s.dt,
+        Ts=s.period, t_end=s.t_end, dtype=config.dtype, controller=ctl.kind,
+        feedback=ctl.feedback, n_samples=int(signals["t"].size), wall_time_s=wall,
+        piezojax_version=__version__, jax_version=jax.__version__,
+    )  # fmt: skip
+    write_json(out / "metrics.json", dict(metrics, run=run))
+    write_bytes(out / "config.toml", source)
+    figures = plots.plot_simulation(
+        signals, out, l=float(ctl.l), M1=float(ctl.M1), M2=float(ctl.M2),
+        title=f"{pathlib.Path(args.config).stem}: {ctl.kind}, {s.mode} mode, {s.method}, "
+        f"dt = {s.dt:g} s",
+    )  # fmt: skip
+    out = staged.commit()
+
+    held = "yes" if metrics["barrier_held"] else (
+        f"no (|e| >= l = {float(ctl.l):g} first at t = {metrics['first_violation_time']:.4g} s)"
+    )  # fmt: skip
+    after = metrics["max_abs_e_after_1s"]
+    after = f"{after:.6g} mN" if np.isfinite(after) else f"n/a (t_end = {s.t_end:g} s < 1 s)"
+    print(f"simulated {s.t_end:g} s of {args.config} ({s.mode} mode, {s.method}, dt = {s.dt:g} s) "
+          f"in {wall:.2f} s")  # fmt: skip
+    print(f"  iae = {metrics['iae']:.6g} mN*s, max|e| after 1 s = {after}, barrier held: {held}")
+    print(f"  wrote trajectory.csv, metrics.json, config.toml and {len(figures)} figure(s) "
+          f"to {out}")  # fmt: skip
+    return EXIT_OK
