@@ -9,6 +9,7 @@ another CPU, stays inside it; a change of the model or the wiring anywhere does 
 
 import importlib.util
 import json
+import math
 import pathlib
 import warnings
 
@@ -79,3 +80,41 @@ def test_sweep_matches_its_golden():
         assert_close(
             f"sweep {k}", got["columns"][k], v, want["method"], want["n_steps"], want["dtype"]
         )
+
+
+FIT_GOLDEN = json.loads((ROOT / "tests" / "golden" / "fits.json").read_text())
+
+
+def test_every_fit_golden_is_a_shipped_config():
+    assert sorted(FIT_GOLDEN["fits"]) == sorted(RECORD.FITS)
+    assert all((ROOT / "configs" / name).is_file() for name in RECORD.FITS)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", sorted(FIT_GOLDEN["fits"]))
+def test_fit_matches_its_golden(name, tmp_path, shared_data):
+    """A fit converges to the golden minimum, within what its stopping rule allows.
+
+    The fit stops when the cost J falls by less than ``ftol`` (relative) in an iteration, so a
+    run that differs by rounding stops within about ``ftol * J`` of the same minimum: the costs
+    agree to ``2 ftol J``. Near the minimum ``J - J* = ½ δᵀHδ`` and the reported covariance is
+    ``C = 2 J/(N - p) H⁻¹``, so that gap moves parameter i by at most
+    ``se_i sqrt((N - p) ftol)`` (``se_i`` its standard error); twice that for two runs, plus
+    the step rule's ``2 xtol (|p_i| + xtol)``."""
+    from piezojax.config.fit import load_fit_config
+
+    want = FIT_GOLDEN["fits"][name]
+    got = RECORD.fit_golden(name, tmp_path)
+    opts = load_fit_config(ROOT / "configs" / name).options
+    assert (got["exit_code"], got["converged"]) == (want["exit_code"], want["converged"])
+    assert got["free_names"] == want["free_names"] and got["n_samples"] == want["n_samples"]
+    n, ftol, xtol = want["n_samples"], opts.ftol, opts.xtol
+    assert abs(got["cost"] - want["cost"]) <= 2 * ftol * want["cost"], (got["cost"], want["cost"])
+    for k, v in want["params"].items():
+        g, w = np.ravel(got["params"][k]), np.ravel(v)
+        if k not in want["free_names"]:
+            assert np.array_equal(g, w), k  # fixed: the config's value, no arithmetic
+            continue
+        se = np.ravel(want["std_errors"][k])
+        tol = 2 * se * math.sqrt((n - len(want["free_names"])) * ftol) + 2 * xtol * (abs(w) + xtol)
+        assert np.all(np.abs(g - w) <= tol), f"{name}: {k} = {g} differs from {w} by > {tol}"
