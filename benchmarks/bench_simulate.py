@@ -7,11 +7,11 @@ keeping the nominal model; the reference and disturbance are shared, so their va
 grid are hoisted once. Measured in one run on this machine:
 
 - piezojax, ``jit(vmap(simulate))`` returning only metrics (ISE, IAE, max|e|, u range; the loop
-  saves only e and u), float64 and float32, and in float64 also ``vmap(sweep.online_metrics)``
+  saves only e and u), float64 and float32, and in float64 also ``vmap(online_metrics)``
   (the metrics accumulated in the scan's carry, as ``piezojax sweep`` runs; rows "online"),
   on 1 CPU device and sharded over 2 forced CPU devices
   (``XLA_FLAGS=--xla_force_host_platform_device_count=2`` is set before JAX starts its
-  backend, with XLA:CPU's small-loop kernels as the CLI sets them, ``piezojax.xla_flags``,
+  backend, with XLA:CPU's small-loop kernels as the CLI sets them, ``piezojax._xla.flags``,
   unless ``--xla-default``; the 1-device rows commit the batch to one device, the 2-device
   rows shard it with a ``Mesh`` and ``NamedSharding`` over the batch axis);
 - the NumPy implementation of the same scheme (``numpy_reference.simulate_paper``), vectorised
@@ -20,15 +20,15 @@ grid are hoisted once. Measured in one run on this machine:
   by step (one solve per 1 ms step with the memories held);
 - piezojax's first-call compile time and the cost of ``jax.grad`` of the ISE with respect to the
   controller gains (k1, k2) relative to one forward simulation (batch 1, and batch 64 with a
-  summed loss; batch 1024 for the default and the reverse pass only), for the default
-  (forward sensitivities, as for any gradient w.r.t. at most
-  ``SimSettings.forward_sensitivity_max`` scalars or scalars x batch at most
-  ``forward_sensitivity_width``), the reverse pass (each step rematerialised), stored
-  residuals (``remat_step=False``) and checkpointed blocks (``checkpoint=True``), and of the
-  default and the reverse pass with respect to every parameter of the loop (batch 1 and 64)
-  and to a few sets of parameters (batch 1); in the sampled mode (Dormand-Prince, Ts = dt),
-  its default (the reverse pass) against forward sensitivities asked for
-  (``SAMPLED_CASES``: the plant's 9 parameters at batch 1, θ and four gains at batch 64).
+  summed loss; batch 1024 for the default and the reverse pass only), for each gradient
+  strategy of ``GRAD_VARIANTS`` (``piezojax.gradients``): the default ``Auto()`` (forward
+  sensitivities within its limits), the reverse pass ``Reverse()`` (each step
+  rematerialised), stored residuals ``Reverse(remat=False)`` and checkpointed blocks
+  ``Reverse(checkpoint=True)``, and of the default and the reverse pass with respect to every
+  parameter of the loop (batch 1 and 64) and to a few sets of parameters (batch 1); in the
+  sampled mode (Dormand-Prince, Ts = dt), its default (the reverse pass) against forward
+  sensitivities asked for (``SAMPLED_CASES``: the plant's 9 parameters at batch 1, θ and four
+  gains at batch 64).
 
 Scenario-steps per second = batch × steps / wall time (best of ``--repeats``); it does not depend
 on the horizon, so the slow baselines run shorter horizons (stated in the table).
@@ -87,14 +87,17 @@ sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 import numpy_reference as npref  # noqa: E402
 
 import piezojax as pj  # noqa: E402
+from piezojax.gradients import Auto, ForwardSensitivity, Reverse  # noqa: E402
 from piezojax.io import write_json  # noqa: E402
-from piezojax.models.params import TABLE_I  # noqa: E402
-from piezojax.studies.sweep import online_metrics  # noqa: E402
+from piezojax.models.controllers import NOMINAL_GAINS  # noqa: E402
+from piezojax.models.params import PHYSICAL_NAMES, TABLE_I  # noqa: E402
+from piezojax.sim.run import online_metrics  # noqa: E402
 
 PERTURBED = ("d_p", "p", "k_ob", "A", "B", "Gamma")
 BLF_GAINS = ("l", "k1", "k2", "L1", "M1", "L2", "M2")
 METRIC_KEYS = ("ise", "iae", "max_abs_e", "u_min", "u_max", "barrier_held", "finite")
 PATHS = {"trajectory": "simulate + trajectory_metrics", "online": "sweep.online_metrics"}
+AUTO = Auto()
 
 
 def perturbed_plants(batch: int, seed: int = 0, spread: float = 0.1) -> dict[str, np.ndarray]:
@@ -134,9 +137,10 @@ def best_time(fn, repeats: int) -> float:
 class JaxBench:
     """The jitted batched simulation for one dtype: ``run(plant) -> metrics`` per scenario."""
 
-    def __init__(self, t_end: float, dtype, **settings):
+    def __init__(self, t_end: float, dtype, gradient=AUTO, **settings):
         self.dtype = dtype
         self.settings = pj.SimSettings(t_end=t_end, save=("t", "e", "u"), **settings)
+        self.gradient = gradient
         self.model = pj.parameter_set(1, dtype=dtype)
         self.scenario = pj.Scenario.create(
             pj.Squdel.create(dtype=dtype), pj.PaperDisturbance.create(1.0, dtype=dtype), dtype=dtype
@@ -154,7 +158,8 @@ class JaxBench:
 
     def _metrics(self, plant, gains=None, model=None, observer=None):
         params = self.params(plant, gains, model, observer)
-        traj = pj.simulate(params, self.scenario, self.settings, check=False)
+        traj = pj.simulate(params, self.scenario, self.settings, check=False,
+                           gradient=self.gradient)  # fmt: skip
         m = pj.trajectory_metrics(traj, self.gains.l)
         return {k: m[k] for k in METRIC_KEYS}
 
@@ -162,11 +167,12 @@ class JaxBench:
         return jax.vmap(self._metrics)(plant)
 
     def _run_online(self, plant):
-        """The same metrics accumulated in the scan's carry (``sweep.online_metrics``, the path
+        """The same metrics accumulated in the scan's carry (``online_metrics``, the path
         ``piezojax sweep`` runs), no trajectory stored."""
 
         def one(p):
-            m = online_metrics(self.params(p), self.scenario, self.settings)
+            m = online_metrics(self.params(p), self.scenario, self.settings,
+                               gradient=self.gradient)  # fmt: skip
             return {k: m[k] for k in METRIC_KEYS}
 
         return jax.vmap(one)(plant)
@@ -252,13 +258,12 @@ def bench_first_call(t_end, log):
     return dict(first_call_s=first, steady_s=steady, t_end=t_end, save="all signals")
 
 
-REVERSE = dict(forward_sensitivity_max=0, forward_sensitivity_width=0)  # no forward sensitivities
-GRAD_VARIANTS = {  # label: SimSettings keywords of the gradient
-    # forward sensitivities for <= 4 scalars (k1, k2 are 2) or scalars x batch <= 128
-    "default": {},
-    "reverse pass": REVERSE,  # each step rematerialised (remat_step)
-    "stored residuals": dict(remat_step=False, **REVERSE),
-    "checkpoint": dict(checkpoint=True),  # reverse pass + blocks of sqrt(N) steps
+GRAD_VARIANTS = {  # label: the gradient strategy
+    # forward sensitivities for <= 4 scalars (k1, k2 are 2) or scalars x batch within the width
+    "default": AUTO,
+    "reverse pass": Reverse(),  # each step rematerialised
+    "stored residuals": Reverse(remat=False),
+    "checkpoint": Reverse(checkpoint=True),  # reverse pass + blocks of sqrt(N) steps
 }
 
 
@@ -267,7 +272,7 @@ GRAD_SUBSETS = {  # label: the parameters of a batch-1 gradient, (group, field) 
     "tuning gains k1 k2 L1 M1 L2 M2 theta": [("controller", n) for n in
                                              ("k1", "k2", "L1", "M1", "L2", "M2")]
     + [("observer", "theta")],
-    "the true plant's 9 physical parameters": [("plant", n) for n in pj.params.PHYSICAL_NAMES],
+    "the true plant's 9 physical parameters": [("plant", n) for n in PHYSICAL_NAMES],
 }  # fmt: skip
 
 
@@ -287,9 +292,9 @@ SAMPLED_CASES = [  # label, (group, field) pairs, batch: the sampled mode's grad
     ("theta", GRAD_SUBSETS["theta"], 64),
     ("k1 k2 L1 M1", [("controller", n) for n in ("k1", "k2", "L1", "M1")], 64),
 ]  # fmt: skip
-SAMPLED_VARIANTS = {  # label: SimSettings keywords on top of mode = "sampled"
-    "default (the sampled mode's: reverse pass)": {},
-    "forward sensitivities": dict(forward_sensitivity_max=64),
+SAMPLED_VARIANTS = {  # label: the gradient strategy in the sampled mode
+    "default (the sampled mode's: reverse pass)": AUTO,
+    "forward sensitivities": ForwardSensitivity(max_scalars=64),
 }
 
 
@@ -299,13 +304,14 @@ def bench_grad_sampled(t_end, repeats, log, cases=SAMPLED_CASES):
     asked for, for each of ``cases`` (the parameters shared by the batch)."""
     out = []
     for (label, names, B), variant in [(c, v) for c in cases for v in SAMPLED_VARIANTS]:
-        kw = dict(mode="sampled", **SAMPLED_VARIANTS[variant])
-        bench = JaxBench(t_end, jnp.float64, **kw)
+        kw = dict(mode="sampled")
+        bench = JaxBench(t_end, jnp.float64, gradient=SAMPLED_VARIANTS[variant], **kw)
         plant = bench.plant(perturbed_plants(B), device=jax.devices()[0])
         groups = dict(plant=jax.tree.map(lambda a: a[0], plant), model=bench.model,
                       observer=bench.observer, controller=bench.gains)  # fmt: skip
         t_f, t_g = time_subset(bench, plant, groups, names, repeats)
         out.append(dict(batch=B, variant=f"sampled mode, {variant}, {label}", settings=kw,
+                        gradient=repr(SAMPLED_VARIANTS[variant]),
                         t_end=t_end, forward_s=t_f, value_and_grad_s=t_g, ratio=t_g / t_f,
                         n_gradient_entries=len(names)))  # fmt: skip
         log(f"  grad B={B} sampled mode, {variant}, {label} ({len(names)} numbers): forward "
@@ -316,7 +322,7 @@ def bench_grad_sampled(t_end, repeats, log, cases=SAMPLED_CASES):
 def grad_k12(t_end, B, variant, fwd, repeats, log) -> dict:
     """The row of value_and_grad of the summed ISE w.r.t. (k1, k2) at batch B for the settings
     ``GRAD_VARIANTS[variant]``, against the forward ``fwd`` and central differences."""
-    bench = JaxBench(t_end, jnp.float64, **GRAD_VARIANTS[variant])
+    bench = JaxBench(t_end, jnp.float64, gradient=GRAD_VARIANTS[variant])
     k12 = jnp.array([120.0, 100.0])
     vg = jax.jit(jax.value_and_grad(bench.ise_loss, argnums=1))
     plant = bench.plant(perturbed_plants(B), device=jax.devices()[0])
@@ -329,7 +335,7 @@ def grad_k12(t_end, B, variant, fwd, repeats, log) -> dict:
           / (2 * eps[i]) for i in range(2)]  # fmt: skip
     log(f"  grad B={B} {variant}: forward {t_f * 1e3:.1f} ms, value_and_grad {t_g * 1e3:.1f} ms, "
         f"ratio {t_g / t_f:.2f}; grad {np.asarray(grad)} vs central FD {np.asarray(fd)}")  # fmt: skip
-    return dict(batch=B, variant=variant, settings=GRAD_VARIANTS[variant], t_end=t_end,
+    return dict(batch=B, variant=variant, gradient=repr(GRAD_VARIANTS[variant]), t_end=t_end,
                 forward_s=t_f, value_and_grad_s=t_g, ratio=t_g / t_f, loss=float(value),
                 grad=np.asarray(grad).tolist(), grad_fd=fd)  # fmt: skip
 
@@ -355,7 +361,7 @@ def bench_grad(t_end, batches, repeats, log):
            for B, variant in [(B, v) for v in GRAD_VARIANTS for B in batches]]  # fmt: skip
     every = jax.jit(JaxBench(t_end, jnp.float64).ise_every)
     for B, variant in [(B, v) for B in batches for v in ("default", "reverse pass")]:
-        bench = JaxBench(t_end, jnp.float64, **GRAD_VARIANTS[variant])
+        bench = JaxBench(t_end, jnp.float64, gradient=GRAD_VARIANTS[variant])
         vg = jax.jit(jax.value_and_grad(bench.ise_every, argnums=(0, 1, 2, 3)))
         plant = bench.plant(perturbed_plants(B), device=jax.devices()[0])
         args = (plant, bench.model, bench.observer, bench.gains)
@@ -366,7 +372,7 @@ def bench_grad(t_end, batches, repeats, log):
         t_f, t_p, t_g = best_times([lambda a=args: every(*a), lambda p=plant, k=k12: fwd(p, k),
                                     lambda a=args, g=vg: g(*a)], grad_repeats)  # fmt: skip
         out.append(dict(batch=B, variant=f"{variant}, every parameter",
-                        settings=GRAD_VARIANTS[variant], t_end=t_end, forward_s=t_f,
+                        gradient=repr(GRAD_VARIANTS[variant]), t_end=t_end, forward_s=t_f,
                         value_and_grad_s=t_g, ratio=t_g / t_f, loss=float(value),
                         forward_k12_s=t_p, ratio_vs_k12_forward=t_g / t_p,
                         n_gradient_entries=n_leaves))  # fmt: skip
@@ -382,9 +388,10 @@ def bench_grad(t_end, batches, repeats, log):
         for variant in ("default", "reverse pass")
     ]
     for label, names, variant in subsets:
-        bench = JaxBench(t_end, jnp.float64, **GRAD_VARIANTS[variant])
+        bench = JaxBench(t_end, jnp.float64, gradient=GRAD_VARIANTS[variant])
         t_f, t_g = time_subset(bench, plant, groups, names, grad_repeats)
-        out.append(dict(batch=1, variant=f"{variant}, {label}", settings=GRAD_VARIANTS[variant],
+        out.append(dict(batch=1, variant=f"{variant}, {label}",
+                        gradient=repr(GRAD_VARIANTS[variant]),
                         t_end=t_end, forward_s=t_f, value_and_grad_s=t_g, ratio=t_g / t_f,
                         n_gradient_entries=len(names)))  # fmt: skip
         log(f"  grad B=1 {variant}, {label} ({len(names)} numbers): forward {t_f * 1e3:.1f} ms, "
@@ -397,7 +404,7 @@ def numpy_inputs(phys: dict[str, np.ndarray]):
     model = npref.force_coefficients({k: float(v) for k, v in TABLE_I[1].items()})
     o = pj.ObserverGains.create()
     K = npref.observer_gain(float(o.theta), float(o.l_o), float(o.k_o))
-    gains = {k: float(v) for k, v in pj.controllers.NOMINAL_GAINS.items() if k in BLF_GAINS}
+    gains = {k: float(v) for k, v in NOMINAL_GAINS.items() if k in BLF_GAINS}
     x0 = dict(f=1.5, h=2.0, f_hat=0.0, h_hat=0.0, delta_hat=0.0)
     return plant, model, K, gains, x0
 

@@ -51,8 +51,9 @@ from piezojax.io import prepare_output_dir, write_json, write_text  # noqa: E402
 from piezojax.models.drive_plants import CreepPlantParams, PIPlantParams, TwoPolePlantParams  # noqa: E402
 from piezojax.models.params import TABLE_I, GeneralizedPlantParams, PlantParams  # noqa: E402
 from piezojax.plots.simulation import new_figure, save_figure  # noqa: E402
-from piezojax.sim.loop import SimulationDiverged, simulate  # noqa: E402
+from piezojax.sim.diagnostics import SimulationDiverged  # noqa: E402
 from piezojax.sim.metrics import trajectory_metrics  # noqa: E402
+from piezojax.sim.run import simulate  # noqa: E402
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 #: The models of the comparison that the closed-loop plant can host, and how.

@@ -20,12 +20,8 @@ from piezojax._xla.flags import use_small_loops  # noqa: E402
 
 use_small_loops()  # XLA:CPU's one-kernel loops, before the first computation (xla_flags)
 
-from piezojax.identify.compare import (  # noqa: E402
-    compare_models,
-    load_compare_config,
-    save_comparison,
-    table_markdown,
-)
+from piezojax.config.compare import load_compare_config  # noqa: E402
+from piezojax.identify.compare import compare_models, save_comparison, table_markdown  # noqa: E402
 from piezojax.io import prepare_output_dir  # noqa: E402
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]

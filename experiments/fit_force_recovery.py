@@ -33,8 +33,10 @@ from piezojax._xla.flags import use_small_loops  # noqa: E402
 
 use_small_loops()  # XLA:CPU's one-kernel loops, before the first computation (xla_flags)
 
-from piezojax.identify.engine import FitOptions, Record, fit  # noqa: E402
+from piezojax.identify.engine import fit  # noqa: E402
+from piezojax.identify.model import FitOptions  # noqa: E402
 from piezojax.identify.models import FORCE, force_combinations  # noqa: E402
+from piezojax.identify.records import Record  # noqa: E402
 from piezojax.io import prepare_output_dir, write_csv, write_json  # noqa: E402
 from piezojax.models.params import force_coefficients, parameter_set  # noqa: E402
 from piezojax.models.plant import force_rate, hysteresis_rate  # noqa: E402

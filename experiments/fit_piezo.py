@@ -33,8 +33,10 @@ from piezojax._xla.flags import use_small_loops  # noqa: E402
 use_small_loops()  # XLA:CPU's one-kernel loops, before the first computation (xla_flags)
 
 from piezojax.config.fit import load_fit_config  # noqa: E402
-from piezojax.identify.engine import ParamSpec, fit, predict  # noqa: E402
+from piezojax.identify.engine import fit  # noqa: E402
+from piezojax.identify.model import ParamSpec  # noqa: E402
 from piezojax.identify.models import displacement_physical  # noqa: E402
+from piezojax.identify.simulate import predict  # noqa: E402
 from piezojax.io import prepare_output_dir, write_json  # noqa: E402
 from piezojax.plots.fit import plot_fit  # noqa: E402
 

@@ -35,7 +35,7 @@ import numpy as np
 jax.config.update("jax_enable_x64", True)
 from piezojax._xla.flags import use_small_loops  # noqa: E402
 
-use_small_loops()  # XLA:CPU's one-kernel loops, before the first computation (xla_flags)
+use_small_loops()  # XLA:CPU's one-kernel loops, before the first computation (piezojax._xla.flags)
 jax.config.update("jax_compilation_cache_dir", tempfile.mkdtemp(prefix="piezojax_jit_"))
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
 jax.config.update("jax_persistent_cache_min_entry_size_bytes", -1)
@@ -43,8 +43,12 @@ jax.config.update("jax_persistent_cache_min_entry_size_bytes", -1)
 from scipy.optimize import least_squares  # noqa: E402
 
 from piezojax.config.fit import load_fit_config  # noqa: E402
-from piezojax.identify.engine import FitOptions, Record, _Problem, _statistics, fit  # noqa: E402
+from piezojax.identify.engine import fit  # noqa: E402
+from piezojax.identify.model import FitOptions  # noqa: E402
 from piezojax.identify.models import FORCE, force_combinations  # noqa: E402
+from piezojax.identify.problem import Problem as _Problem  # noqa: E402
+from piezojax.identify.records import Record  # noqa: E402
+from piezojax.identify.statistics import statistics as _statistics  # noqa: E402
 from piezojax.io import prepare_output_dir, write_json  # noqa: E402
 from piezojax.models.params import force_coefficients, parameter_set  # noqa: E402
 

@@ -20,8 +20,9 @@ from piezojax._xla.flags import use_small_loops  # noqa: E402
 
 use_small_loops()  # XLA:CPU's one-kernel loops, before the first computation (xla_flags)
 
+from piezojax.config.tune import load_tune_config  # noqa: E402
 from piezojax.io import prepare_output_dir, write_json  # noqa: E402
-from piezojax.studies.tune import Tuner, draw_set, load_tune_config  # noqa: E402
+from piezojax.studies.tune import Tuner, draw_set  # noqa: E402
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 

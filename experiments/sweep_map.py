@@ -25,11 +25,11 @@ use_small_loops()  # XLA:CPU's one-kernel loops, before the first computation (x
 
 import numpy as np  # noqa: E402
 
+from piezojax.config.sweep import parse_sweep_config  # noqa: E402
 from piezojax.io import write_json  # noqa: E402
 from piezojax.plots.sweep import plot_probability_map  # noqa: E402
 from piezojax.studies.sweep import (  # noqa: E402
     SweepSpec,
-    parse_sweep_config,
     probability_map,
     run_sweep,
     summarize,

@@ -31,7 +31,8 @@ os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=4"
 import jax
 jax.config.update("jax_enable_x64", True)
 import numpy as np
-from piezojax.studies.sweep import parse_sweep_config, run_sweep, batch_mesh, METRIC_NAMES
+from piezojax.config.sweep import parse_sweep_config
+from piezojax.studies.sweep import run_sweep, batch_mesh, METRIC_NAMES
 raw = tomllib.loads(open(sys.argv[1]).read())
 cfg, spec = parse_sweep_config(raw)
 spec = dataclasses.replace(spec, draws=int(sys.argv[2]), chunk=int(sys.argv[2]))
@@ -96,8 +97,9 @@ def main(argv=None) -> int:
     import jax
 
     from piezojax._xla.flags import use_small_loops
+    from piezojax.config.sweep import parse_sweep_config
     from piezojax.io import write_json
-    from piezojax.studies.sweep import parse_sweep_config, run_sweep, summarize
+    from piezojax.studies.sweep import run_sweep, summarize
 
     use_small_loops()  # XLA:CPU's one-kernel loops, before the first computation (xla_flags)
 

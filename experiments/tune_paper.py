@@ -32,6 +32,7 @@ from piezojax._xla.flags import use_small_loops  # noqa: E402
 
 use_small_loops()  # XLA:CPU's one-kernel loops, before the first computation (xla_flags)
 
+from piezojax.config.tune import load_tune_config, parse_tune_config  # noqa: E402
 from piezojax.io import prepare_output_dir, write_json  # noqa: E402
 from piezojax.plots.tune import (  # noqa: E402
     plot_law_comparison,
@@ -43,8 +44,6 @@ from piezojax.studies.tune import (  # noqa: E402
     SET_TAGS,
     Tuner,
     draw_set,
-    load_tune_config,
-    parse_tune_config,
     random_search,
     summary,
     tune,

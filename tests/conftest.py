@@ -1,7 +1,16 @@
 """Tests run in float64 and with XLA:CPU's small-loop kernels, as the CLI does (both set here,
-never in the library)."""
+never in the library).
 
+A run's processes (the pytest-xdist workers and the subprocesses that tests start) share one XLA
+compilation cache: a directory made for the run and removed at its end, so that a program that
+two workers, or two tests' wrappers of the same function, compile is compiled once per run. No
+run reads what an earlier one left, so a run from a fresh clone takes what any run takes; set
+``PIEZOJAX_TEST_XLA_CACHE=0`` to compile every program in every process (docs/testing.md)."""
+
+import os
 import pathlib
+import shutil
+import tempfile
 
 import jax
 import pytest
@@ -12,6 +21,32 @@ jax.config.update("jax_enable_x64", True)
 use_small_loops()
 
 SHARED = pathlib.Path(__file__).resolve().parents[2] / "shared"
+
+#: The cache's settings, as the environment variables that JAX reads when it is imported (by the
+#: xdist workers and the subprocesses); ``pytest_configure`` applies them to this process.
+XLA_CACHE_ENV = dict(JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
+                     JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="-1")  # fmt: skip
+
+
+def pytest_configure(config):
+    """The run's compilation cache: made by the controlling process (xdist's, or the only one)
+    and inherited through the environment by every process it starts."""
+    if os.environ.get("PIEZOJAX_TEST_XLA_CACHE", "1") == "0":
+        return
+    if not hasattr(config, "workerinput"):
+        config.piezojax_xla_cache = tempfile.mkdtemp(prefix="piezojax-test-xla-cache-")
+        os.environ.update(XLA_CACHE_ENV, JAX_COMPILATION_CACHE_DIR=config.piezojax_xla_cache)
+    elif "JAX_COMPILATION_CACHE_DIR" not in os.environ:
+        return
+    jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", -1)
+
+
+def pytest_unconfigure(config):
+    path = getattr(config, "piezojax_xla_cache", None)
+    if path is not None:
+        shutil.rmtree(path, ignore_errors=True)
 
 
 @pytest.fixture(scope="session")

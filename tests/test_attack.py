@@ -80,9 +80,14 @@ def loop():
     return cfg.params, cfg.scenario, cfg.settings
 
 
+#: The search of both tests below (the CLI's from ``ATTACK``): one set of compiled programs.
+ATTACK = dict(starts=4, iterations=4, spacing=0.02, learning_rate=0.5, soft_after=0.05,
+              bound=20.0, bisection_steps=2, max_doublings=2)  # fmt: skip
+
+
 def test_gradient_ascent_raises_the_objective_and_counts_simulations(loop):
     params, scenario, settings = loop
-    spec = AttackSpec(starts=4, iterations=4, spacing=0.02, learning_rate=0.5, soft_after=0.05)
+    spec = AttackSpec(**ATTACK)
     r = gradient_attack(params, scenario, settings, spec, 3.0, stop_when_broken=False)
     assert r["simulations"] == 16 and len(r["objective"]) == 4
     assert r["objective"][-1] > r["objective"][0]  # ascent works through the closed loop
@@ -90,10 +95,11 @@ def test_gradient_ascent_raises_the_objective_and_counts_simulations(loop):
     k = r["best_knots"]
     assert np.max(np.abs(k)) <= 3.0 * (1 + 1e-12)
     assert np.max(np.abs(np.diff(k))) / 0.02 <= 30.0 * (1 + 1e-12)
-    # a huge bound breaks the barrier (also for random search), a tiny one does not
-    big = random_search(params, scenario, settings, spec, 200.0, 8)
-    small = random_search(params, scenario, settings, spec, 1e-3, 8)
-    assert big["broken"] and not small["broken"] and big["simulations"] == 8
+    # a huge bound breaks the barrier (also for random search), a tiny one does not; the
+    # budget of the CLI's comparison, starts x iterations
+    big = random_search(params, scenario, settings, spec, 200.0, 16)
+    small = random_search(params, scenario, settings, spec, 1e-3, 16)
+    assert big["broken"] and not small["broken"] and big["simulations"] == 16
 
 
 def run_cli(*argv):
@@ -104,8 +110,7 @@ def run_cli(*argv):
 
 
 def test_cli_attack_writes_its_files(tmp_path, loop):
-    extra = ("\n[attack]\nstarts = 4\niterations = 4\nspacing = 0.02\nlearning_rate = 0.5\n"
-             "bound = 20.0\nbisection_steps = 2\nmax_doublings = 2\n")  # fmt: skip
+    extra = "\n[attack]\n" + "".join(f"{k} = {v}\n" for k, v in ATTACK.items())
     config = tmp_path / "attack.toml"
     config.write_text(short_text(extra))
     rc, stdout, stderr = run_cli("attack", config, "--out", tmp_path / "out")
@@ -125,7 +130,7 @@ def test_cli_attack_writes_its_files(tmp_path, loop):
 def test_spacing_past_the_horizon_and_starts_that_cannot_fit_are_refused(loop):
     import tomllib
 
-    from piezojax.cli.sweep import parse_attack_config
+    from piezojax.config.attack import parse_attack_config
     from piezojax.config.common import ConfigError
     from piezojax.studies.attack import check_attack
 

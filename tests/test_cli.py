@@ -18,8 +18,10 @@ import piezojax
 from piezojax import cli
 from piezojax.cli import common as cli_common
 from piezojax.config.simulation import load_config
-from piezojax.sim.loop import SIGNAL_NAMES, SimulationDiverged, simulate
+from piezojax.sim.diagnostics import SimulationDiverged
 from piezojax.sim.metrics import trajectory_metrics
+from piezojax.sim.run import simulate
+from piezojax.sim.settings import SIGNAL_NAMES
 
 PAPER = pathlib.Path(__file__).resolve().parents[1] / "configs" / "paper.toml"
 REQUIRED_COLUMNS = ("t", "f", "f_ref", "e", "u", "u_dot", "h", "f_hat", "h_hat", "delta",

@@ -179,7 +179,8 @@ def test_paper_mode_is_first_order_in_dt():
 
 def test_vmap_equals_python_loop():
     """One batch varying the parameter set (plant = model), k1, k2, theta and the disturbance
-    gain at once."""
+    gain at once (Euler steps: batching does not depend on the integrator, and one stage compiles
+    several times faster than six)."""
     cases = [(1, 120.0, 100.0, 8.8, 1.0), (4, 80.0, 100.0, 8.8, 3.0),
              (1, 160.0, 60.0, 9.5, 0.5), (4, 120.0, 140.0, 8.0, 2.0)]  # fmt: skip
     params, scenarios = [], []
@@ -192,7 +193,7 @@ def test_vmap_equals_python_loop():
             )
         )
         scenarios.append(Scenario.create(Squdel.create(), PaperDisturbance.create(G)))
-    st = SimSettings(t_end=2.0)
+    st = SimSettings(t_end=2.0, method="euler")
     loop = [simulate(p, s, st) for p, s in zip(params, scenarios, strict=True)]
     stack = lambda xs: jax.tree.map(lambda *a: jnp.stack(a), *xs)  # noqa: E731
     batched = jax.vmap(lambda p, s: simulate(p, s, st))(stack(params), stack(scenarios))
@@ -211,9 +212,9 @@ def test_vmap_equals_python_loop():
 
 
 def test_new_parameter_values_do_not_recompile():
-    from piezojax.sim.loop import _run_compiled
+    from piezojax.sim.run import _run_compiled
 
-    st = SimSettings(t_end=0.5)
+    st = SimSettings(t_end=0.5, method="euler")  # the cache does not depend on the integrator
     sc = Scenario.create(Squdel.create(), PaperDisturbance.create(1.0))
     simulate(LoopParams.create(parameter_set(1)), sc, st)
     size = _run_compiled._cache_size()

@@ -12,9 +12,11 @@ import pytest
 
 from piezojax import cli
 from piezojax.config.common import ConfigError
-from piezojax.identify.compare import information_criteria, load_compare_config
-from piezojax.identify.engine import Record, predict
+from piezojax.config.compare import load_compare_config
+from piezojax.identify.compare import information_criteria
 from piezojax.identify.models import DISPLACEMENT
+from piezojax.identify.records import Record
+from piezojax.identify.simulate import predict
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 BW = dict(alpha1=1.0, alpha2=0.01, k=0.13, a=1.5e-4, g=9e-6, B=1.1e-3, offset=-0.1, rho0=0.0,

@@ -13,6 +13,7 @@ import pytest
 
 from piezojax.config.common import ConfigError
 from piezojax.config.simulation import load_config, parse_config
+from piezojax.gradients.strategy import Reverse
 from piezojax.models.observer import observer_gain
 from piezojax.models.params import PHYSICAL_NAMES, TABLE_I, force_coefficients
 
@@ -295,7 +296,8 @@ def test_boolean_settings_must_be_booleans(raw):
             raw["simulation"][key] = bad
             refused(raw, f"simulation.{key}")
         raw["simulation"][key] = 0
-        assert getattr(parse_config(raw).settings, key) == 0
+    # both limits 0 and remat_step = false: the reverse pass without rematerialisation
+    assert parse_config(raw).gradient == Reverse(remat=False)
     raw["initial"]["allow_outside_barrier"] = "yes"
     refused(raw, "initial.allow_outside_barrier")
 

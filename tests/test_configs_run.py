@@ -2,7 +2,13 @@
 hostile input, item 11: a shipped config that crashes after its work is a defect no unit test
 saw). Each is shortened where its full run is slow: a 0.3 s horizon, a few draws, iterations or
 starts, a 0.4 s data window; nothing else changes, so every code path the config selects (model,
-mode, family, printing of the results) still runs."""
+mode, family, printing of the results) still runs.
+
+The default suite reads every config at full size as its subcommand does before the work
+(``test_shipped_config_parses``) and runs two of them end to end; the end-to-end runs of the
+others are in ``make test-slow`` (each compiles its own programs, and every subcommand's
+command line runs end to end in the default suite on a small config of its own: test_cli,
+test_sweep, test_tune, test_attack, test_identify_cli, test_compare, test_hostile_identify)."""
 
 import pathlib
 import tomllib
@@ -11,6 +17,13 @@ import numpy as np
 import pytest
 import tomli_w
 from test_cli import run
+
+from piezojax.config.attack import parse_attack_config
+from piezojax.config.compare import load_compare_config
+from piezojax.config.fit import load_fit_config
+from piezojax.config.simulation import load_config
+from piezojax.config.sweep import parse_sweep_config
+from piezojax.config.tune import parse_tune_config
 
 CONFIGS = pathlib.Path(__file__).resolve().parents[1] / "configs"
 ALL = sorted(p.name for p in CONFIGS.glob("*.toml"))
@@ -105,13 +118,39 @@ def write_shortened(name: str, tmp: pathlib.Path) -> pathlib.Path:
     return path
 
 
-#: Runs of a minute or more, in ``make test-slow``: compare fits seven models; the
-#: Prandtl-Ishlinskii fit's CLI path is also run by tests/test_hostile_identify.py.
-SLOW = {"compare_piezo.toml", "fit_piezo_pi.toml"}
+#: The configs run end to end in the default suite: a fit of a shipped record (the data window's
+#: shortening) and a sweep (the draws'); the others run in ``make test-slow`` (module docstring).
+#: There compare fits seven models, and the Prandtl-Ishlinskii fit's command line is also run by
+#: tests/test_hostile_identify.py.
+DEFAULT = {"fit_piezo_sparse.toml", "sweep_uncertainty.toml"}
+
+
+def parse_shipped(path: pathlib.Path):
+    """What the subcommand of the config at ``path`` reads and checks before its work: the
+    configuration, and a fit's record (the window of its data file)."""
+    raw = tomllib.loads(path.read_text())
+    cmd = command(raw)
+    if cmd == "fit":
+        cfg = load_fit_config(path)
+        return cfg, cfg.record() if cfg.data.file is not None else None
+    if cmd == "compare":
+        spec = load_compare_config([path])
+        return spec, [e.config.record(spec.data) for e in spec.entries]
+    if cmd == "simulate":
+        return load_config(path)
+    parse = dict(sweep=parse_sweep_config, tune=parse_tune_config, attack=parse_attack_config)
+    return parse[cmd](raw)
+
+
+@pytest.mark.parametrize("name", ALL)
+@pytest.mark.filterwarnings("ignore:plant. B = .* Lemma 5:UserWarning")  # sets 2, 3 (SPEC §1)
+def test_shipped_config_parses(name, shared_data):
+    """At full size (no shortening), with its data file where it names one."""
+    assert parse_shipped(CONFIGS / name)
 
 
 @pytest.mark.parametrize(
-    "name", [pytest.param(n, marks=pytest.mark.slow) if n in SLOW else n for n in ALL]
+    "name", [n if n in DEFAULT else pytest.param(n, marks=pytest.mark.slow) for n in ALL]
 )
 def test_shipped_config_runs_from_the_cli(name, tmp_path, shared_data):
     config = write_shortened(name, tmp_path)

@@ -1,7 +1,8 @@
 """Sensor delay (issue 5): the observer and controller see $y = f(t - dT)$ + noise, d an integer
 number of sample periods. A zero delay is today's loop exactly; the sampled mode with a delay
 agrees with the independent SciPy loop of ``reference_loop.py``; delays vmap; sweeps grid over
-them."""
+them. Only the comparison with the SciPy loop needs DOPRI5; the rest runs Euler steps (a delay
+does not depend on the integrator, and one stage compiles several times faster than six)."""
 
 import dataclasses
 import tomllib
@@ -25,17 +26,17 @@ from piezojax import (
     trajectory_metrics,
 )
 from piezojax.config.common import ConfigError
+from piezojax.config.scenarios import distribution_from_table
+from piezojax.config.sweep import parse_sweep_config
+from piezojax.sim.run import online_metrics
 from piezojax.studies.scenarios import (
     PlantUncertainty,
     ScenarioDistribution,
-    distribution_from_table,
     draw,
     scenario_key,
 )
 from piezojax.studies.sweep import (
     SweepSpec,
-    online_metrics,
-    parse_sweep_config,
     reproduce,
     run_sweep,
 )
@@ -52,7 +53,8 @@ def _paper():
 @pytest.mark.parametrize("mode", ["paper", "sampled"])
 def test_zero_delay_is_the_undelayed_loop_exactly(mode):
     params, sc = _paper()
-    st = SimSettings(t_end=0.1, dt=1e-3, mode=mode, Ts=None if mode == "paper" else 2e-3)
+    st = SimSettings(t_end=0.1, dt=1e-3, mode=mode, method="euler",
+                     Ts=None if mode == "paper" else 2e-3)  # fmt: skip
     noise = 0.01 * jax.random.normal(jax.random.PRNGKey(0), (st.n_steps + 1,))
     ref = simulate(params, sc, st, noise)
     for delay in (None, 0):
@@ -102,7 +104,7 @@ def test_sampled_delay_matches_independent_reference():
 
 def test_paper_mode_delay_changes_the_error_and_vmaps():
     params, sc = _paper()
-    st = SimSettings(t_end=0.2, dt=1e-3, max_delay=5, save=("e", "f"))
+    st = SimSettings(t_end=0.2, dt=1e-3, method="euler", max_delay=5, save=("e", "f"))
     run = jax.jit(lambda d: simulate(params, sc, st, delay=d, check=False).signals)
     batched = jax.vmap(run)(jnp.arange(6, dtype=jnp.int32))
     for d in range(6):

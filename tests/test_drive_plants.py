@@ -1,7 +1,9 @@
 """The closed loop on plants with internal states (``drive_plants``: Prandtl–Ishlinskii plays,
 Bouc-Wen with creep, Bouc-Wen behind two poles), carried after the loop's seven: the plumbing
 against classical plants, the dynamics against an independent SciPy loop, gradients against
-finite differences, vmap against a loop."""
+finite differences, vmap against a loop. The plumbing, the gradient and vmap run Euler steps
+(they do not depend on the integrator, and one stage compiles several times faster than six);
+the comparisons with SciPy run DOPRI5."""
 
 import dataclasses
 import math
@@ -42,7 +44,7 @@ def test_zero_play_weights_are_the_linear_plant(mode):
     P = parameter_set(1)
     lin = dataclasses.replace(P, A=jnp.zeros_like(P.A), B=jnp.zeros_like(P.B),
                               Gamma=jnp.zeros_like(P.Gamma))  # fmt: skip
-    st = SimSettings(t_end=1.0, mode=mode, method="dopri5")
+    st = SimSettings(t_end=1.0, mode=mode, method="euler")
     model = LoopParams.create(P)
     a = simulate(dataclasses.replace(model, plant=lin), _scenario(), st)
     b = simulate(dataclasses.replace(model, plant=_pi(P, np.zeros(4), P.d_p)), _scenario(), st)
@@ -91,7 +93,7 @@ def test_sampled_mode_on_a_pi_plant_matches_solve_ivp():
 
 def test_gradient_wrt_play_weights_matches_finite_differences():
     P = parameter_set(1)
-    st = SimSettings(t_end=1.0, mode="sampled", method="rk4")
+    st = SimSettings(t_end=1.0, mode="sampled", method="euler")
     base = dataclasses.replace(LoopParams.create(P), plant=_pi(P, np.full(4, 0.2), 0.4))
 
     def ise(w):
@@ -111,7 +113,7 @@ def test_gradient_wrt_play_weights_matches_finite_differences():
 
 def test_vmap_over_pi_plants_equals_a_loop():
     P = parameter_set(1)
-    st = SimSettings(t_end=0.5, mode="paper")
+    st = SimSettings(t_end=0.5, mode="paper", method="euler")
     ws = np.array([[0.3, 0.2, 0.2, 0.1], [0.1, 0.1, 0.4, 0.2]])
     plants = [_pi(P, w, 0.4) for w in ws]
     base = LoopParams.create(P)
@@ -139,7 +141,7 @@ def test_creep_plant_without_creep_is_the_classical_plant(mode):
                                  k_ob=P.k_ob, kc=0.0, tau_c=1.0, x0=[-2.0, 0.0],
                                  **_loop_form(P))  # fmt: skip
     sc = Scenario.create(Squdel.create(), SumOfSines.create(**SINES), f0=1.5, h0=2.0)
-    st = SimSettings(t_end=2.0, mode=mode, method="dopri5")
+    st = SimSettings(t_end=2.0, mode=mode, method="euler")
     base = LoopParams.create(P)
     a, b = simulate(base, sc, st), simulate(dataclasses.replace(base, plant=cr), sc, st)
     for k in STATES:  # the same loop, arranged otherwise: rounding (rounding.rounding_atol)

@@ -27,7 +27,6 @@ import numpy as np
 import pytest
 from jax import lax
 
-from piezojax.identify.engine import Record, predict
 from piezojax.identify.hysteresis import (
     DISPLACEMENT_ASYM,
     DISPLACEMENT_GBW,
@@ -43,8 +42,10 @@ from piezojax.identify.models import (
     force_combinations,
     force_physical,
 )
-from piezojax.models.bouc_wen import bouc_wen_rate, generalized_bouc_wen_rate
-from piezojax.models.drive_plants import play_rates
+from piezojax.identify.records import Record
+from piezojax.identify.simulate import predict
+from piezojax.models.bouc_wen import bouc_wen_rate
+from piezojax.models.hysteresis import generalized_bouc_wen_rate, play_rate
 from piezojax.models.params import PHYSICAL_NAMES, PlantParams, force_coefficients, parameter_set
 from piezojax.models.plant import force_rate, hysteresis_rate
 from piezojax.sim.integrate import DOPRI5, rk_step
@@ -244,7 +245,7 @@ def test_asym_physical_is_the_actuator_with_a_quadratic_input():
 def _play_rates(q, x, u, v):
     rho, *z = x
     z = jnp.stack(z)
-    zd = play_rates(z, u, v, q["thresholds"], q["eps"])
+    zd = play_rate(z, u, v, q["thresholds"], q["eps"])
     drive = q["w0"] * u + jnp.sum(q["weights"] * z)
     return ((drive - rho) / q["alpha2"], *zd)
 

@@ -115,6 +115,6 @@ def test_fit_matches_its_golden(name, tmp_path, shared_data):
         if k not in want["free_names"]:
             assert np.array_equal(g, w), k  # fixed: the config's value, no arithmetic
             continue
-        se = np.ravel(want["std_errors"][k])
+        se = np.ravel(np.asarray(want["std_errors"][k], dtype=float))  # fit.json writes "inf"
         tol = 2 * se * math.sqrt((n - len(want["free_names"])) * ftol) + 2 * xtol * (abs(w) + xtol)
         assert np.all(np.abs(g - w) <= tol), f"{name}: {k} = {g} differs from {w} by > {tol}"

@@ -1,5 +1,6 @@
 """Gradients through the full 10 s closed loop (paper mode, nominal scenario) against central
-finite differences, and checkpointed against plain reverse mode (STYLE.md, "Tests")."""
+finite differences, checkpointed against plain reverse mode (STYLE.md, "Tests"), and every
+gradient strategy (``piezojax.gradients``) against the others."""
 
 import dataclasses
 
@@ -21,14 +22,15 @@ from piezojax import (
     simulate,
     trajectory_metrics,
 )
-from piezojax.sim.loop import checkpoint_block
+from piezojax.gradients import Auto, ForwardSensitivity, Reverse
+from piezojax.gradients.checkpoint import checkpoint_block
 
 NAMES = ("k1", "k2", "theta", "A", "B", "Gamma")
 K_O = float(ObserverGains.create().k_o)  # held fixed while theta moves
 X0 = np.array([120.0, 100.0, 8.8, 0.40648, 0.40648, 0.00833])
 
 
-def _ise(x, settings):
+def _ise(x, settings, gradient=Auto()):  # noqa: B008 (a frozen dataclass)
     """ISE = $\\int_0^{10} e^2 dt$ (trapezoid) as a function of (k1, k2, θ, A, B, Γ); A, B, Γ
     change in plant and model together (one parameter set feeds all three, as in Fig. 7)."""
     k1, k2, theta, A, B, G = (x[i] for i in range(6))
@@ -39,13 +41,13 @@ def _ise(x, settings):
         controller=ControllerGains.create(k1=k1, k2=k2),
     )
     sc = Scenario.create(Squdel.create(), PaperDisturbance.create(1.0))
-    traj = simulate(params, sc, settings)
+    traj = simulate(params, sc, settings, gradient=gradient)
     return trajectory_metrics(traj, params.controller.l)["ise"]
 
 
-#: the settings of the reverse pass (without them a gradient w.r.t. these six scalars at batch 1
-#: takes forward sensitivities)
-REVERSE = dict(forward_sensitivity_max=0, forward_sensitivity_width=0)
+#: the reverse pass (without it a gradient w.r.t. these six scalars at batch 1 takes forward
+#: sensitivities)
+REVERSE = Reverse()
 
 
 def test_grad_matches_central_differences_10s():
@@ -73,22 +75,40 @@ def test_grad_matches_central_differences_10s():
 
 
 def test_checkpointed_and_plain_gradients_agree():
-    """The reverse pass (each step rematerialised), stored residuals (``remat_step=False``),
-    checkpointed blocks (``checkpoint=True``) and the default (forward sensitivities for these
-    six scalars) give one gradient."""
-    st = SimSettings(t_end=10.0, **REVERSE)
+    """The reverse pass (each step rematerialised), stored residuals (``remat=False``),
+    checkpointed blocks (``checkpoint=True``: 100 blocks of 100 steps) and the default
+    (``Auto``: forward sensitivities for these six scalars) give one gradient. Euler steps: how
+    the steps are stored or recomputed does not depend on the integrator, and one stage compiles
+    several times faster than DOPRI5's six (whose strategies the next test compares)."""
+    st = SimSettings(t_end=10.0, method="euler")
     x0 = jnp.asarray(X0)
-    default = jax.jit(jax.grad(lambda x: _ise(x, st)))(x0)
-    d = SimSettings()  # the defaults, which take forward sensitivities for six scalars
-    forward = {k: getattr(d, k) for k in REVERSE}
-    for kw in (dict(remat_step=False), dict(checkpoint=True), forward):
-        other = jax.jit(jax.grad(lambda x, kw=kw: _ise(x, st.replace(**kw))))(x0)
+    default = jax.jit(jax.grad(lambda x: _ise(x, st, REVERSE)))(x0)
+    for g in (Reverse(remat=False), Reverse(checkpoint=True), Auto()):
+        other = jax.jit(jax.grad(lambda x, g=g: _ise(x, st, g)))(x0)
         # the same operations, recomputed in the backward pass: equal to roundoff (measured
         # ~1e-15 relative); 1e-10 allows XLA to fuse the recomputation differently
-        np.testing.assert_allclose(other, default, rtol=1e-10, atol=0, err_msg=str(kw))
+        np.testing.assert_allclose(other, default, rtol=1e-10, atol=0, err_msg=str(g))
 
 
-@pytest.mark.slow  # 66 s on 2 cores without AVX-512 (seven compiled reverse-mode programs); the
+def test_every_gradient_strategy_gives_the_same_gradient():
+    """``Reverse``, ``ForwardSensitivity`` and ``Auto`` (forward sensitivities here) give one
+    gradient of the ISE w.r.t. (k1, k2, θ) over 0.2 s: rounding only
+    (``rounding.derivative_atol``). The rematerialised, stored and checkpointed reverse passes
+    are compared over 10 s of Euler steps above, ``online_metrics`` and the sampled mode in
+    test_sensitivity."""
+    st = SimSettings(t_end=0.2)
+    rest = jnp.asarray(X0[3:])
+    grads = {g: jax.jit(jax.grad(lambda x, g=g: _ise(jnp.concatenate([x, rest]), st, g)))(
+        jnp.asarray(X0[:3])) for g in (REVERSE, ForwardSensitivity(max_scalars=8), Auto())}  # fmt: skip
+    want = grads[REVERSE]
+    assert np.all(np.asarray(want) != 0)
+    for g, got in grads.items():
+        np.testing.assert_allclose(
+            got, want, rtol=0, atol=derivative_atol(want, st), err_msg=str(g)
+        )
+
+
+@pytest.mark.slow  # seven compiled reverse-mode programs; the
 # forward sensitivities' vmap and Hessian, and the barrier under every transformation, stay
 # in the default suite (test_sensitivity, test_stacked_fusion_barrier_...)
 def test_batched_and_second_order_derivatives():
@@ -96,39 +116,39 @@ def test_batched_and_second_order_derivatives():
     the stacked fusion barrier), and the Hessian through the rematerialised step equals the one
     through stored residuals (an earlier batching rule of that barrier broke it); the reverse
     pass's (``test_sensitivity`` checks the forward sensitivities')."""
-    st = SimSettings(t_end=0.2, **REVERSE)
-    grad = jax.jit(jax.grad(lambda x: _ise(x, st)))
+    st = SimSettings(t_end=0.2)
+    grad = jax.jit(jax.grad(lambda x: _ise(x, st, REVERSE)))
     for n in (1, 3):
         xs = jnp.asarray(X0) * jnp.linspace(0.98, 1.02, n)[:, None]
         loop = np.stack([grad(x) for x in xs])
         for how in (jax.grad, jax.jacfwd):
-            batched = jax.jit(jax.vmap(how(lambda x: _ise(x, st))))(xs)
+            batched = jax.jit(jax.vmap(how(lambda x: _ise(x, st, REVERSE))))(xs)
             np.testing.assert_allclose(batched, loop, rtol=0, atol=derivative_atol(loop, st),
                                        err_msg=f"{n} {how}")  # fmt: skip
-    hess = jax.jit(jax.hessian(lambda x: _ise(x, st)))(jnp.asarray(X0))
-    stored = jax.jit(jax.hessian(lambda x: _ise(x, st.replace(remat_step=False))))(jnp.asarray(X0))
+    hess = jax.jit(jax.hessian(lambda x: _ise(x, st, REVERSE)))(jnp.asarray(X0))
+    stored = jax.jit(jax.hessian(lambda x: _ise(x, st, Reverse(remat=False))))(jnp.asarray(X0))
     assert np.all(np.isfinite(hess))
     # second order: the tangent of a tangent, again ~3x the operations (rounding.py)
     tol = rounding_atol(stored, st, ulps=4 * DERIVATIVE_ULPS)
     np.testing.assert_allclose(hess, stored, rtol=0, atol=tol)
 
 
-def _residuals_per_step(settings):
+def _residuals_per_step(settings, gradient):
     """Numbers the reverse pass of the ISE stores (the leaves of ``jax.vjp``'s function), per
     scan step."""
-    _, vjp_fn = jax.vjp(lambda x: _ise(x, settings), jnp.asarray(X0))
+    _, vjp_fn = jax.vjp(lambda x: _ise(x, settings, gradient), jnp.asarray(X0))
     return sum(leaf.size for leaf in jax.tree.leaves(vjp_fn)) / settings.n_steps
 
 
-@pytest.mark.slow  # 23 s: a memory claim, not a derivative
+@pytest.mark.slow  # a memory claim, not a derivative
 def test_remat_and_checkpoint_shrink_the_stored_residuals():
-    """Measured at 2.5 s: about 292 numbers per step stored without ``remat_step``, 32 with it
+    """Measured at 2.5 s: about 292 numbers per step stored without ``remat``, 32 with it
     (the loop state, the hoisted signals, the loss's inputs), 4 with checkpointed blocks and
     signals evaluated in the step (``hoist=False``), which no longer grows with the state."""
-    st = SimSettings(t_end=2.5, **REVERSE)
-    stored = _residuals_per_step(st.replace(remat_step=False))
-    remat = _residuals_per_step(st)
-    blocks = _residuals_per_step(st.replace(checkpoint=True, hoist=False))
+    st = SimSettings(t_end=2.5)
+    stored = _residuals_per_step(st, Reverse(remat=False))
+    remat = _residuals_per_step(st, REVERSE)
+    blocks = _residuals_per_step(st.replace(hoist=False), Reverse(checkpoint=True))
     assert remat < stored / 5, (stored, remat)
     assert blocks < remat / 4, (remat, blocks)
 
@@ -136,14 +156,14 @@ def test_remat_and_checkpoint_shrink_the_stored_residuals():
 def test_checkpoint_blocks_cover_every_step():
     """Block length ceil(sqrt(N)), and a remainder block when it does not divide N: the same
     trajectory as the plain scan for N = 1 (one block), a square (50 x 50: 2500 steps) and a
-    prime (2003 steps)."""
+    prime (2003 steps). Euler steps: the blocks do not depend on the integrator."""
     assert [checkpoint_block(n) for n in (1, 2, 4, 5, 2500, 2003)] == [1, 2, 2, 3, 50, 45]
     params = LoopParams.create(parameter_set(1))
     sc = Scenario.create(Squdel.create(), PaperDisturbance.create(1.0))
     for t_end in (1e-3, 2.5, 2.003):
-        st = SimSettings(t_end=t_end, save=("f", "e"))
+        st = SimSettings(t_end=t_end, method="euler", save=("f", "e"))
         a = simulate(params, sc, st).signals
-        b = simulate(params, sc, st.replace(checkpoint=True)).signals
+        b = simulate(params, sc, st, gradient=Reverse(checkpoint=True)).signals
         for k in a:
             assert a[k].shape == (st.n_steps + 1,)
             # another program (a scan of blocks): rounding only (rounding.rounding_atol)
@@ -168,9 +188,9 @@ def test_sampled_mode_gradient_finite_and_matches_fd():
 
 
 def test_fusion_barriers_are_identities_in_value_jvp_and_vjp():
-    """``closed_loop._materialize`` (performance only) must not change a value or a derivative
+    """``_xla.barrier.materialize`` (performance only) must not change a value or a derivative
     in any of its placements, batched or not."""
-    from piezojax.sim.loop import _materialize
+    from piezojax._xla.barrier import materialize as _materialize
 
     pred = jnp.asarray(True)
     f = lambda x: jnp.tanh(x) * x  # noqa: E731
@@ -188,10 +208,10 @@ def test_fusion_barriers_are_identities_in_value_jvp_and_vjp():
 
 
 def test_stacked_fusion_barrier_is_an_identity_under_every_transformation():
-    """Several values pass ``_materialize`` stacked (a primitive with its own batching, JVP and
+    """Several values pass ``materialize`` stacked (a primitive with its own batching, JVP and
     transpose rules): values, JVP, VJP, the linear transpose, vmap over some of the values, a
     batched predicate and second derivatives all equal those of the plain function."""
-    from piezojax.sim.loop import _materialize
+    from piezojax._xla.barrier import materialize as _materialize
 
     pred = jnp.asarray(True)
 

@@ -15,9 +15,11 @@ import pytest
 from test_cli import run
 from test_identify import GAUGED
 
-from piezojax.identify.engine import FitError, FitOptions, Model, ParamSpec, Record, fit, predict
+from piezojax.identify.engine import fit
+from piezojax.identify.model import FitError, FitOptions, Model, ParamSpec
 from piezojax.identify.models import DISPLACEMENT, FORCE
-from piezojax.identify.records import load_record
+from piezojax.identify.records import Record, load_record
+from piezojax.identify.simulate import predict
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 FORCE_TRUTH = dict(a1=1.036, a2=0.828, a3=0.2215, Ahat=0.0836, B=0.406, Gammahat=0.00833,

@@ -16,8 +16,10 @@ import pytest
 
 from piezojax import limits, simulate
 from piezojax.config.simulation import parse_config
-from piezojax.sim.loop import SimSettings, simulation_bytes
-from piezojax.studies.sweep import parse_sweep_config, run_sweep
+from piezojax.config.sweep import parse_sweep_config
+from piezojax.sim.diagnostics import simulation_bytes
+from piezojax.sim.settings import SimSettings
+from piezojax.studies.sweep import run_sweep
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 PAPER = ROOT / "configs" / "paper.toml"

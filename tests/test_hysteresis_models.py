@@ -14,7 +14,7 @@ from scipy.integrate import solve_ivp
 from scipy.signal import lsim
 
 from piezojax.config.simulation import load_config
-from piezojax.identify.engine import FitOptions, Model, ParamSpec, Record, fit, predict
+from piezojax.identify.engine import fit
 from piezojax.identify.hysteresis import (
     DISPLACEMENT_2POLE,
     DISPLACEMENT_ASYM,
@@ -24,16 +24,24 @@ from piezojax.identify.hysteresis import (
     SPARSE_REGRESSION,
     U_REF,
     gbw_physical,
+    prandtl_ishlinskii_model,
+)
+from piezojax.identify.model import FitOptions, Model, ParamSpec
+from piezojax.identify.models import DISPLACEMENT, MODELS
+from piezojax.identify.records import Record
+from piezojax.identify.simulate import predict
+from piezojax.models.bouc_wen import bouc_wen_rate
+from piezojax.models.hysteresis import (
+    abs_power_m1,
+    generalized_bouc_wen_rate,
     play_initial_state,
     play_operator,
     play_rate,
-    prandtl_ishlinskii_model,
 )
-from piezojax.identify.models import DISPLACEMENT, MODELS
-from piezojax.models.bouc_wen import abs_power_m1, bouc_wen_rate, generalized_bouc_wen_rate
 from piezojax.models.params import GeneralizedPlantParams, force_coefficients, parameter_set
 from piezojax.models.plant import force_rate, hysteresis_rate
-from piezojax.sim.loop import SimSettings, simulate
+from piezojax.sim.run import simulate
+from piezojax.sim.settings import SimSettings
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 BW = dict(alpha1=1.0, alpha2=0.01, k=0.13, a=1.5e-4, g=9e-6, B=1.1e-3, offset=-0.1, rho0=0.3,
@@ -333,12 +341,14 @@ def test_generalized_force_model_against_actuator_and_object():
     c = force_coefficients(P)
     d = {k: float(v) for k, v in P.as_dict().items()}
     amp, om = 5.0, 3.0
+    # the model's rates, one compiled call per evaluation of the right-hand side
+    rates = jax.jit(lambda f, h, u, v: (force_rate(c, f, u, v, hysteresis_rate(c, h, v), h, 0.0),
+                                        hysteresis_rate(c, h, v)))  # fmt: skip
 
     def rhs_force(t, x):
         f, h = x
         u, v = amp * np.sin(om * t), amp * om * np.cos(om * t)
-        hd = float(hysteresis_rate(c, h, v))
-        return [float(force_rate(c, f, u, v, hd, h, 0.0)), hd]
+        return [float(r) for r in rates(f, h, u, v)]
 
     def rhs_rho(t, x):
         rho, h = x
@@ -372,8 +382,9 @@ def test_generalized_plant_gradient_in_n(paper):
         traj = simulate(dataclasses.replace(p, plant=gp), paper.scenario, s, check=False)
         return jnp.sum(traj["e"] ** 2) * s.period
 
-    g = jax.grad(ise)(1.0)
+    g = jax.jit(jax.grad(ise))(1.0)
     assert np.isfinite(g)
+    ise = jax.jit(ise)
     fd = (ise(1.0 + 1e-5) - ise(1.0 - 1e-5)) / 2e-5
     np.testing.assert_allclose(g, fd, rtol=1e-4)
 

@@ -9,17 +9,8 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
-from piezojax.identify.engine import (
-    FitError,
-    FitOptions,
-    Model,
-    ParamSpec,
-    Record,
-    fit,
-    predict,
-    simulate_record,
-    stage_inputs,
-)
+from piezojax.identify.engine import fit
+from piezojax.identify.model import FitError, FitOptions, Model, ParamSpec
 from piezojax.identify.models import (
     DISPLACEMENT,
     FORCE,
@@ -29,6 +20,8 @@ from piezojax.identify.models import (
     force_combinations,
     force_physical,
 )
+from piezojax.identify.records import Record
+from piezojax.identify.simulate import predict, simulate_record, stage_inputs
 from piezojax.models.bouc_wen import bouc_wen_rate
 from piezojax.models.params import force_coefficients, parameter_set
 from piezojax.sim.integrate import RK4

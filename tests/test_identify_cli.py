@@ -10,9 +10,10 @@ import numpy as np
 import pytest
 
 from piezojax import cli
-from piezojax.identify.engine import FitError, Record, predict
+from piezojax.identify.model import FitError
 from piezojax.identify.models import FORCE, force_combinations
-from piezojax.identify.records import check_time_base, load_record
+from piezojax.identify.records import Record, check_time_base, load_record
+from piezojax.identify.simulate import predict
 from piezojax.models.params import force_coefficients, parameter_set
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]

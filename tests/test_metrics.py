@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from piezojax import trajectory_metrics
-from piezojax.sim.loop import Trajectory
+from piezojax.sim.run import Trajectory
 
 
 def _trajectory(seed=0, n=401, t_end=2.0, with_extra=True):

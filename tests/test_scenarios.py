@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from piezojax.config.common import ConfigError
+from piezojax.config.scenarios import distribution_from_table
 from piezojax.config.simulation import load_config
 from piezojax.models.params import PHYSICAL_NAMES, TABLE_I
 from piezojax.models.signals import PaperDisturbance
@@ -19,7 +20,6 @@ from piezojax.studies.scenarios import (
     DisturbanceFamily,
     PlantUncertainty,
     ScenarioDistribution,
-    distribution_from_table,
     draw,
     draw_batch,
     index_draw,

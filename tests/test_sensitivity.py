@@ -1,7 +1,14 @@
-"""Forward sensitivities under reverse mode (``piezojax.sensitivity``, the default of
-``simulate`` for gradients w.r.t. at most ``SimSettings.forward_sensitivity_max`` scalars, or
-more while scalars x batch is at most ``forward_sensitivity_width``): the same derivatives as
-the reverse pass in every transformation, and the switch at the thresholds."""
+"""Forward sensitivities under reverse mode (``piezojax.gradients.sensitivity``; ``simulate``'s
+``gradient=Auto()`` takes them in the paper mode for at most 4 scalars, or more while scalars x
+batch is within the width, ``ForwardSensitivity(max_scalars, width)`` sets the limits): the same
+derivatives as the reverse pass in every transformation, the switch at the thresholds, and the
+rule of ``Auto`` and of the configuration's gradient keys (``gradients.strategy``).
+
+The closed loop's identities run the paper's DOPRI5 in the first of them
+(``test_closed_loop_gradient_equals_the_reverse_pass``, and test_gradients over 10 s) and Euler
+steps in the others: what they check (chunks, batched and shared parameters, every parameter,
+every signal, the sampled mode's rule, ``online_metrics``) does not depend on the integrator,
+and a one-stage step compiles several times faster than six stages."""
 
 import dataclasses
 
@@ -22,10 +29,11 @@ from piezojax import (
     simulate,
     trajectory_metrics,
 )
-from piezojax.gradients import sensitivity
+from piezojax.gradients import Auto, ForwardSensitivity, Reverse, sensitivity, strategy
+from piezojax.gradients.packing import pack_model
 from piezojax.gradients.sensitivity import forward_sensitive
 from piezojax.models.params import PHYSICAL_NAMES
-from piezojax.sim.loop import pack_model, prepare
+from piezojax.sim.loop import prepare
 
 
 def _toy(x, c, n):
@@ -40,8 +48,8 @@ def _toy(x, c, n):
     return dict(total=total, trace=trace, count=count, grid=grid)
 
 
-#: the settings of the reverse pass: no forward sensitivities at all
-REVERSE = dict(forward_sensitivity_max=0, forward_sensitivity_width=0)
+#: the reverse pass: no forward sensitivities at all
+REVERSE = Reverse()
 
 
 def _wrapped(max_scalars, seen, plain=None, **kw):
@@ -223,11 +231,11 @@ def test_toy_batched_parameters_under_jit_and_vmap():
         np.testing.assert_allclose(g, w, rtol=1e-12)
 
 
-def _ise(theta, settings, names=("k1", "k2")):
+def _ise(theta, settings, gradient=Auto(), names=("k1", "k2")):  # noqa: B008 (frozen)
     gains = ControllerGains.create(**dict(zip(names, theta, strict=True)))
     params = LoopParams.create(parameter_set(1), controller=gains)
     sc = Scenario.create(Squdel.create(), PaperDisturbance.create(1.0))
-    traj = simulate(params, sc, settings)
+    traj = simulate(params, sc, settings, gradient=gradient)
     return trajectory_metrics(traj, params.controller.l)["ise"]
 
 
@@ -235,15 +243,14 @@ def test_closed_loop_gradient_equals_the_reverse_pass():
     """grad of the ISE w.r.t. (k1, k2) over 1 s: forward sensitivities (the default) against
     the reverse pass (``REVERSE``) and central differences, also under vmap."""
     st = SimSettings(t_end=1.0)
-    rev = st.replace(**REVERSE)
     x0 = jnp.asarray([120.0, 100.0])
-    grad_rev = jax.jit(jax.grad(lambda x: _ise(x, rev)))
+    grad_rev = jax.jit(jax.grad(lambda x: _ise(x, st, REVERSE)))
     g_fwd = jax.jit(jax.grad(lambda x: _ise(x, st)))(x0)
     g_rev = grad_rev(x0)
     # the same derivative of the same operations in another order: rounding.derivative_atol
     np.testing.assert_allclose(g_fwd, g_rev, rtol=0, atol=derivative_atol(g_rev, st))
     h = 1e-6 * np.abs(np.asarray(x0))
-    fd = [(_ise(x0.at[i].add(h[i]), rev) - _ise(x0.at[i].add(-h[i]), rev)) / (2 * h[i])
+    fd = [(_ise(x0.at[i].add(h[i]), st) - _ise(x0.at[i].add(-h[i]), st)) / (2 * h[i])
           for i in range(2)]  # fmt: skip
     np.testing.assert_allclose(g_fwd, fd, rtol=1e-5)
     xs = x0 * jnp.linspace(0.9, 1.1, 3)[:, None]
@@ -257,11 +264,11 @@ def test_closed_loop_forward_sensitivities_in_chunks(monkeypatch):
     pairs takes the forward sensitivities in two chunks and equals the reverse pass (the toy
     test covers a remainder)."""
     calls = _spy_chunks(monkeypatch, 2)
-    st = SimSettings(t_end=0.2, save=("t", "e", "u"))
+    st = SimSettings(t_end=0.2, method="euler", save=("t", "e", "u"))
     xs = jnp.asarray([120.0, 100.0]) * jnp.linspace(0.9, 1.1, 4)[:, None]
     got = jax.jit(jax.grad(lambda xs: jnp.sum(jax.vmap(lambda x: _ise(x, st))(xs))))(xs)
     assert calls == [2]
-    want = jax.jit(jax.vmap(jax.grad(lambda x: _ise(x, st.replace(**REVERSE)))))(xs)
+    want = jax.jit(jax.vmap(jax.grad(lambda x: _ise(x, st, REVERSE))))(xs)
     np.testing.assert_allclose(got, want, rtol=0, atol=derivative_atol(want, st))
 
 
@@ -271,7 +278,7 @@ def test_closed_loop_hessian_equals_the_reverse_pass():
     sensitivities) equals the reverse pass's."""
     x0 = jnp.asarray([120.0, 100.0])
     short = SimSettings(t_end=0.2)
-    want = jax.jit(jax.hessian(lambda x: _ise(x, short.replace(**REVERSE))))(x0)
+    want = jax.jit(jax.hessian(lambda x: _ise(x, short, REVERSE)))(x0)
     # second order: the tangent of a tangent, again ~3x the operations (rounding.py)
     tol = rounding_atol(want, short, ulps=4 * DERIVATIVE_ULPS)
     np.testing.assert_allclose(jax.jit(jax.hessian(lambda x: _ise(x, short)))(x0), want, rtol=0,
@@ -283,17 +290,19 @@ def test_closed_loop_gradient_wrt_every_parameter():
     batch 1 by the width rule, at the width of the per-thunk runtime) equals the reverse
     pass's, leaf by leaf."""
     sc = Scenario.create(Squdel.create(), PaperDisturbance.create(1.0))
-    st = SimSettings(t_end=0.2, save=("t", "e", "u"), forward_sensitivity_width=128)
+    st = SimSettings(t_end=0.2, method="euler", save=("t", "e", "u"))
+    wide = ForwardSensitivity(width=128)
 
-    def loss(params, settings):
-        return trajectory_metrics(simulate(params, sc, settings, check=False), 0.6)["ise"]
+    def loss(params, gradient):
+        traj = simulate(params, sc, st, check=False, gradient=gradient)
+        return trajectory_metrics(traj, 0.6)["ise"]
 
     params = LoopParams.create(parameter_set(1))
     n = sum(np.size(x) for x in jax.tree.leaves(params) if jnp.issubdtype(x.dtype, jnp.inexact))
-    n_max, width = st.sensitivity_limits
-    assert n_max < n <= width
+    plan = strategy.resolve(wide, st)
+    assert plan.max_scalars < n <= plan.width
     grad = jax.jit(jax.grad(loss), static_argnums=1)
-    got, want = grad(params, st), grad(params, st.replace(**REVERSE))
+    got, want = grad(params, wide), grad(params, REVERSE)
     nonzero = 0
     for g, w in zip(jax.tree.leaves(got), jax.tree.leaves(want), strict=True):
         np.testing.assert_allclose(g, w, rtol=0, atol=derivative_atol(w, st))
@@ -307,22 +316,24 @@ def test_closed_loop_gradient_with_batched_gains():
     the reverse pass's."""
     params = LoopParams.create(parameter_set(1))
     sc = Scenario.create(Squdel.create(), PaperDisturbance.create(1.0))
-    st = SimSettings(t_end=0.05, save=("t", "f_ref", "e", "u"))
+    st = SimSettings(t_end=0.05, method="euler", save=("t", "f_ref", "e", "u"))
     ks = jnp.asarray([[120.0, 100.0], [130.0, 90.0]])
 
-    def traj(k, settings):
+    def traj(k, gradient):
         gains = dataclasses.replace(params.controller, k1=k[0], k2=k[1])
-        return simulate(dataclasses.replace(params, controller=gains), sc, settings, check=False)
+        p = dataclasses.replace(params, controller=gains)
+        return simulate(p, sc, st, check=False, gradient=gradient)
 
-    def loss(ks, settings):
-        out = jax.vmap(jax.jit(traj, static_argnums=1), in_axes=(0, None))(ks, settings)
-        for name in settings.save:  # the shapes seen under grad (extra axis: jax-ml/jax#16374)
-            assert out.signals[name].shape == (2, settings.n_steps + 1), name
+    def loss(ks, gradient):
+        out = jax.vmap(jax.jit(traj, static_argnums=1), in_axes=(0, None))(ks, gradient)
+        for name in st.save:  # the shapes seen under grad (extra axis: jax-ml/jax#16374)
+            assert out.signals[name].shape == (2, st.n_steps + 1), name
         return jnp.sum(jax.vmap(lambda t: trajectory_metrics(t, 0.6)["ise"])(out))
 
-    want = jax.grad(loss)(ks, st.replace(**REVERSE))
+    want = jax.grad(loss)(ks, REVERSE)
     assert np.all(np.asarray(want) != 0)
-    np.testing.assert_allclose(jax.grad(loss)(ks, st), want, rtol=0, atol=derivative_atol(want, st))
+    got = jax.grad(loss)(ks, Auto())
+    np.testing.assert_allclose(got, want, rtol=0, atol=derivative_atol(want, st))
 
 
 def test_pack_model_packs_the_perturbed_constants():
@@ -340,14 +351,14 @@ def test_pack_model_packs_the_perturbed_constants():
                         ((("controller", "k1"), ("controller", "k2")), 2),
                         ((("observer", "theta"), ("plant", "A")), 4),  # K (3) and A
                         (tuple(("plant", n) for n in PHYSICAL_NAMES), 8)]:  # fmt: skip
-        packed, unpack = pack_model(params, live(*names))
+        packed, unpack = pack_model(prepare, params, live(*names))
         got = jax.tree.leaves(unpack(packed))
         for g, w in zip(got, want, strict=True):
             np.testing.assert_array_equal(g, w)
         vector = packed[0] if isinstance(packed, tuple) else None
         assert (None if vector is None else vector.size) == size, names
     # every leaf: every float of the LoopModel in the vector
-    packed, _ = pack_model(params, (True,) * len(paths))
+    packed, _ = pack_model(prepare, params, (True,) * len(paths))
     assert packed[0].size == sum(np.size(w) for w in want) and packed[1] == []
 
 
@@ -356,20 +367,21 @@ def test_closed_loop_reverse_pass_with_batched_and_shared_parameters():
     packed constants of the reverse pass mix batched and shared entries: its gradient equals
     the forward sensitivities' (the default at this width), leaf by leaf."""
     sc = Scenario.create(Squdel.create(), PaperDisturbance.create(1.0))
-    st = SimSettings(t_end=0.05, save=("t", "e", "u"))
+    st = SimSettings(t_end=0.05, method="euler", save=("t", "e", "u"))
     base = LoopParams.create(parameter_set(1))
     plants = jax.tree.map(lambda x: x * jnp.asarray([1.0, 1.1]), base.plant)
 
-    def loss(plants, rest, settings):
+    def loss(plants, rest, gradient):
         def one(plant):
-            params = dataclasses.replace(rest, plant=plant)
-            return trajectory_metrics(simulate(params, sc, settings, check=False), 0.6)["ise"]
+            traj = simulate(dataclasses.replace(rest, plant=plant), sc, st, check=False,
+                            gradient=gradient)  # fmt: skip
+            return trajectory_metrics(traj, 0.6)["ise"]
 
         return jnp.sum(jax.vmap(one)(plants))
 
     grad = jax.jit(jax.grad(loss, argnums=(0, 1)), static_argnums=2)
-    want = grad(plants, base, st)
-    got = grad(plants, base, st.replace(**REVERSE))
+    want = grad(plants, base, Auto())
+    got = grad(plants, base, REVERSE)
     nonzero = 0
     for g, w in zip(jax.tree.leaves(got), jax.tree.leaves(want), strict=True):
         np.testing.assert_allclose(g, w, rtol=0, atol=derivative_atol(w, st))
@@ -381,28 +393,35 @@ def test_closed_loop_gradient_of_every_saved_signal_with_noise():
     """A loss on every saved signal (the Jacobian of each one is applied), with measurement
     noise: the gradient w.r.t. k1 by forward sensitivities equals the reverse pass's (the
     reverse pass past the threshold is what test_gradients checks, with six scalars)."""
-    st = SimSettings(t_end=0.2)
+    st = SimSettings(t_end=0.2, method="euler")
     params = LoopParams.create(parameter_set(1))
     sc = Scenario.create(Squdel.create(), PaperDisturbance.create(1.0))
 
-    def loss(k1, noise, settings):
+    def loss(k1, noise, gradient):
         p = dataclasses.replace(params, controller=dataclasses.replace(params.controller, k1=k1))
-        traj = simulate(p, sc, settings, noise=noise, check=False)
+        traj = simulate(p, sc, st, noise=noise, check=False, gradient=gradient)
         return sum(jnp.sum(jnp.sin(s)) for s in traj.signals.values())
 
     noise = 1e-3 * jnp.cos(jnp.arange(st.n_steps + 1.0))
     k1 = jnp.asarray(120.0)
     grad = jax.jit(jax.grad(loss), static_argnums=2)
-    want = grad(k1, noise, st.replace(**REVERSE))
+    want = grad(k1, noise, REVERSE)
     assert want != 0
-    np.testing.assert_allclose(grad(k1, noise, st), want, rtol=0, atol=derivative_atol(want, st))
+    got = grad(k1, noise, Auto())
+    np.testing.assert_allclose(got, want, rtol=0, atol=derivative_atol(want, st))
 
 
-def test_forward_sensitivity_settings_must_be_counts():
-    for name in ("forward_sensitivity_max", "forward_sensitivity_width"):
+def test_forward_sensitivity_limits_must_be_counts():
+    for name in ("max_scalars", "width"):
         for bad in (-1, 1.5, True):
-            with pytest.raises(ValueError, match=name):
-                SimSettings(**{name: bad})
+            with pytest.raises(ValueError, match=f"ForwardSensitivity.{name}"):
+                ForwardSensitivity(**{name: bad})
+    for key in ("forward_sensitivity_max", "forward_sensitivity_width"):
+        for bad in (-1, 1.5, True):
+            with pytest.raises(ValueError, match=f"simulation.{key}"):
+                strategy.from_settings(**{key: bad})
+    with pytest.raises(TypeError, match="gradient must be"):
+        strategy.resolve("reverse", SimSettings())
 
 
 @pytest.mark.parametrize("flags, wide", [
@@ -410,72 +429,98 @@ def test_forward_sensitivity_settings_must_be_counts():
     ("--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=1000000", 8),
     ("--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=0", 128),
 ])  # fmt: skip
-def test_forward_sensitivity_defaults_follow_the_mode(monkeypatch, flags, wide):
-    """Unset, the limits are the mode's: (4, 128) in the paper mode, (4, 8) there with
-    XLA:CPU's small-loop kernels on, the reverse pass in the sampled mode, also after
-    ``replace(mode=...)``; a value that is set is kept."""
+def test_auto_follows_the_mode_and_the_small_loop_kernels(monkeypatch, flags, wide):
+    """``Auto``: forward sensitivities for at most 4 scalars or within a width of 128 in the
+    paper mode, 8 there with XLA:CPU's small-loop kernels on (read from ``XLA_FLAGS`` when a
+    call resolves it), the reverse pass in the sampled mode; each step rematerialised, no
+    checkpoints. ``ForwardSensitivity``'s unset limits are Auto's, a set one is kept."""
     monkeypatch.setenv("XLA_FLAGS", flags)
-    assert SimSettings().sensitivity_limits == (4, wide)
-    assert SimSettings(mode="sampled").sensitivity_limits == (0, 0)
-    assert SimSettings().replace(mode="sampled").sensitivity_limits == (0, 0)
-    s = SimSettings(mode="sampled", forward_sensitivity_max=2)
-    assert s.sensitivity_limits == (2, 0)
-    assert s.replace(mode="paper").sensitivity_limits == (2, wide)
-    assert SimSettings(forward_sensitivity_width=128).sensitivity_limits == (4, 128)
+    paper, sampled = SimSettings(), SimSettings(mode="sampled")
+    limits = lambda g, s: (lambda p: (p.max_scalars, p.width))(strategy.resolve(g, s))  # noqa: E731
+    assert strategy.resolve(Auto(), paper) == strategy.Plan(True, False, 4, wide)
+    assert strategy.resolve(Auto(), sampled) == strategy.Plan(True, False, 0, 0)
+    assert Auto().resolve(paper, small_loops=True).width == 8
+    assert Auto().resolve(paper, small_loops=False).width == 128
+    assert limits(Auto(), paper.replace(mode="sampled")) == (0, 0)
+    assert limits(ForwardSensitivity(max_scalars=2), sampled) == (2, 0)
+    assert limits(ForwardSensitivity(max_scalars=2), paper) == (2, wide)
+    assert limits(ForwardSensitivity(width=128), paper) == (4, 128)
+    assert strategy.resolve(Reverse(remat=False, checkpoint=True), paper) == strategy.Plan(
+        False, True, 0, 0)  # fmt: skip
+    stored = strategy.resolve(ForwardSensitivity(fallback=Reverse(remat=False)), paper)
+    assert stored == strategy.Plan(False, False, 4, wide)
+    assert stored.forward_program() == strategy.Plan(False, False, 4, wide)
+
+
+def test_the_configuration_keys_build_the_strategy():
+    """``[simulation] checkpoint remat_step forward_sensitivity_max forward_sensitivity_width``
+    (``strategy.from_settings``): unset, ``Auto()``; ``checkpoint`` the reverse pass whatever
+    the limits; both limits 0 the reverse pass; otherwise forward sensitivities with the
+    reverse pass of ``remat_step`` beyond them."""
+    f = strategy.from_settings
+    assert f() == Auto()
+    assert f(checkpoint=True, forward_sensitivity_max=8) == Reverse(checkpoint=True)
+    assert f(remat_step=False, checkpoint=True) == Reverse(remat=False, checkpoint=True)
+    assert f(forward_sensitivity_max=0, forward_sensitivity_width=0) == Reverse()
+    assert f(remat_step=False) == ForwardSensitivity(fallback=Reverse(remat=False))
+    assert f(forward_sensitivity_max=2) == ForwardSensitivity(max_scalars=2)
+    assert f(forward_sensitivity_width=0) == ForwardSensitivity(width=0)
 
 
 def test_sampled_mode_gradient_takes_the_reverse_pass(monkeypatch):
     """The sampled mode's default gradient w.r.t. k1 is the reverse pass: the sensitivity
     program (the forward-mode variant of the loop) is never traced, and the gradient equals
     the one by forward sensitivities, asked for explicitly."""
-    from piezojax.sim import loop as closed_loop
+    from piezojax.sim import run as sim_run
 
-    st = SimSettings(t_end=0.05, mode="sampled", save=("t", "e", "u"))
+    st = SimSettings(t_end=0.05, mode="sampled", method="euler", save=("t", "e", "u"))
     params = LoopParams.create(parameter_set(1))
     sc = Scenario.create(Squdel.create(), PaperDisturbance.create(1.0))
     traced = []
-    run = closed_loop._run
+    run = sim_run._run
 
-    def spy(*args, settings, **kw):
-        traced.append(settings.remat_step)  # the sensitivity program runs with remat_step off
-        return run(*args, settings=settings, **kw)
+    def spy(*args, plan, **kw):
+        traced.append(plan.remat)  # the sensitivity program runs without rematerialisation
+        return run(*args, plan=plan, **kw)
 
-    def loss(k1, settings):
+    def loss(k1, gradient):
         p = dataclasses.replace(params, controller=dataclasses.replace(params.controller, k1=k1))
-        return trajectory_metrics(simulate(p, sc, settings, check=False), 0.6)["ise"]
+        traj = simulate(p, sc, st, check=False, gradient=gradient)
+        return trajectory_metrics(traj, 0.6)["ise"]
 
     k1 = jnp.asarray(120.0)
-    monkeypatch.setattr(closed_loop, "_run", spy)
-    want = jax.grad(loss)(k1, st)
+    monkeypatch.setattr(sim_run, "_run", spy)
+    grad = jax.jit(jax.grad(loss), static_argnums=1)  # one program each (traced as eagerly)
+    want = grad(k1, Auto())
     assert traced and all(traced)
     traced.clear()
-    got = jax.grad(loss)(k1, st.replace(forward_sensitivity_max=4))
+    got = grad(k1, ForwardSensitivity(max_scalars=4))
     assert False in traced
     assert want != 0
     np.testing.assert_allclose(got, want, rtol=1e-10)
 
 
 def test_online_metrics_gradient_equals_the_reverse_pass():
-    """``sweep.online_metrics`` (noise, a voltage limit): the gradient of a mix of its metrics
-    w.r.t. (k1, theta) by forward sensitivities equals the reverse pass's."""
-    from piezojax.studies.sweep import online_metrics
+    """``online_metrics`` (noise, a voltage limit): the gradient of a mix of its metrics
+    w.r.t. (k1, theta) by forward sensitivities (``Auto``) equals the reverse pass's."""
+    from piezojax.sim.run import online_metrics
 
-    st = SimSettings(t_end=0.5)
+    st = SimSettings(t_end=0.5, method="euler")
     sc = Scenario.create(Squdel.create(), PaperDisturbance.create(1.0))
     key = jax.random.PRNGKey(3)
 
-    def loss(x, settings):
+    def loss(x, gradient):
         base = LoopParams.create(parameter_set(1))
         p = dataclasses.replace(
             base,
             controller=dataclasses.replace(base.controller, k1=x[0]),
             observer=dataclasses.replace(base.observer, theta=x[1]),
         )
-        m = online_metrics(p, sc, settings, 1e-3, key, u_limit=5.0)
+        m = online_metrics(p, sc, st, 1e-3, key, u_limit=5.0, gradient=gradient)
         return m["ise"] + 1e-2 * m["ise_u_dot"] + m["soft_max_ratio"] + m["voltage_excess"]
 
     x0 = jnp.asarray([120.0, 8.8])
-    got = jax.jit(jax.grad(loss), static_argnums=1)(x0, st)
-    want = jax.jit(jax.grad(loss), static_argnums=1)(x0, st.replace(**REVERSE))
+    got = jax.jit(jax.grad(loss), static_argnums=1)(x0, Auto())
+    want = jax.jit(jax.grad(loss), static_argnums=1)(x0, REVERSE)
     assert np.all(np.asarray(want) != 0)
     np.testing.assert_allclose(got, want, rtol=1e-10)

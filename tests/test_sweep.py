@@ -22,6 +22,7 @@ from rounding import rounding_rtol
 
 from piezojax import cli, simulate, trajectory_metrics
 from piezojax.config.common import ConfigError
+from piezojax.config.sweep import parse_sweep_config
 from piezojax.studies.scenarios import (
     DisturbanceFamily,
     PlantUncertainty,
@@ -37,7 +38,6 @@ from piezojax.studies.sweep import (
     chunk_size,
     evaluate_one,
     online_metrics,
-    parse_sweep_config,
     probability_map,
     reproduce,
     result_bytes_per_scenario,
@@ -216,7 +216,8 @@ jax.config.update("jax_enable_x64", True)
 import numpy as np, tomllib
 sys.path.insert(0, sys.argv[1])
 from test_sweep import sweep_text
-from piezojax.studies.sweep import parse_sweep_config, run_sweep, batch_mesh, METRIC_NAMES
+from piezojax.config.sweep import parse_sweep_config
+from piezojax.studies.sweep import run_sweep, batch_mesh, METRIC_NAMES
 config, spec = parse_sweep_config(tomllib.loads(sweep_text()))
 one = run_sweep(spec, config.params, config.scenario, config.settings, mesh=None)
 import dataclasses

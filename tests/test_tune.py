@@ -1,5 +1,7 @@
 """Gain tuning: feasibility by construction, the objective, NaN-safety, gradients against
-finite differences, an end-to-end run and the ``piezojax tune`` CLI."""
+finite differences, an end-to-end run and the ``piezojax tune`` CLI. The sampled loop runs
+Euler substeps over 0.4 s: what is checked does not depend on the integrator, and one stage
+compiles several times faster than RK4's four (docs/tuning.md's examples run RK4)."""
 
 import dataclasses
 import math
@@ -17,28 +19,20 @@ from rounding import derivative_atol, rounding_rtol
 from piezojax.cli.app import main
 from piezojax.config.common import ConfigError
 from piezojax.config.simulation import load_config
+from piezojax.config.tune import parse_tune_config, tuned_config
 from piezojax.models.controllers import check_controller
 from piezojax.models.observer import check_observer, error_eigenvalues
-from piezojax.sim.loop import simulate
 from piezojax.sim.metrics import trajectory_metrics
+from piezojax.sim.run import simulate
+from piezojax.studies.gains import ORDER, GainMap
+from piezojax.studies.objective import Objective, aggregate_weights, barrier_penalty, normalisers
 from piezojax.studies.scenarios import noise_sequence
-from piezojax.studies.tune import (
-    ORDER,
-    GainMap,
-    Objective,
-    Tuner,
-    aggregate_weights,
-    barrier_penalty,
-    draw_set,
-    normalisers,
-    parse_tune_config,
-    random_search,
-    tune,
-    tuned_config,
-)
+from piezojax.studies.tune import Tuner, draw_set, random_search, tune
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 
+#: Every set a multiple of the evaluation chunk (4): one compiled evaluation per law serves the
+#: three sets, random search and the checks below.
 TUNE = """
 [tune]
 gains = ["theta", "l_o", "k_o", "k1", "k2", "L1", "M1", "L2", "M2"]
@@ -47,10 +41,11 @@ iterations = 6
 batch = 4
 learning_rate = 0.3
 eval_every = 2
+chunk = 4
 [tune.sets]
 train = 8
 validation = 4
-test = 6
+test = 8
 [tune.box]
 theta = [4.0, 40.0]
 l_o = [1.0, 100.0]
@@ -74,7 +69,7 @@ uncertainty = 0.1
 
 def tune_text(law="blf", t_end=0.4, extra=""):
     base = (ROOT / "configs" / "paper.toml").read_text()
-    base = base.replace('mode = "paper"', 'mode = "sampled"').replace('"dopri5"', '"rk4"')
+    base = base.replace('mode = "paper"', 'mode = "sampled"').replace('"dopri5"', '"euler"')
     base = base.replace("t_end = 10.0", f"t_end = {t_end}")
     text = base + TUNE + extra
     if law != "blf":
@@ -343,12 +338,12 @@ def test_tuning_lowers_the_objective_and_random_search_uses_the_same_box(problem
 
 def test_sliding_mode_sign_is_smoothed_only_while_training():
     config, spec, _ = parse_tune_config(tomllib.loads(tune_text("smc_ff")))
-    from piezojax.studies.tune import _train_params
+    from piezojax.studies.objective import training_params
 
     assert float(config.params.controller.sign_eps) == 0.0
-    assert float(_train_params(config.params, spec.objective).controller.sign_eps) == 0.01
+    assert float(training_params(config.params, spec.objective).controller.sign_eps) == 0.01
     blf = parse_tune_config(tomllib.loads(tune_text()))[0].params
-    assert _train_params(blf, Objective()) is blf
+    assert training_params(blf, Objective()) is blf
 
 
 def test_tuned_config_replaces_K3_by_the_observer_it_tuned(problem):

@@ -1,10 +1,12 @@
-"""XLA:CPU's small-loop kernels (``piezojax.xla_flags``): parsing, setting, and in effect here."""
+"""XLA:CPU's small-loop kernels (``piezojax._xla.flags``): parsing, setting, and in effect here;
+and the private layer's check of the tested JAX range (``piezojax._xla``)."""
 
 import jax
 import jax.numpy as jnp
 import pytest
 
 import piezojax as pj
+from piezojax import _xla
 from piezojax._xla import flags as xla_flags
 from piezojax._xla.flags import OPTION, small_loop_threshold, small_loops_active, use_small_loops
 
@@ -67,3 +69,13 @@ def test_the_loop_of_one_scenario_is_one_kernel_in_this_process():
     batch = jax.tree.map(lambda x: jnp.broadcast_to(x, (512, *jnp.shape(x))), params)
     many = jax.jit(jax.vmap(run)).lower(batch).compile().as_text()
     assert 'xla_cpu_small_call="true"' not in many
+
+
+def test_a_jax_outside_the_tested_range_warns():
+    """This environment's JAX is in the range ``_xla`` states (pyproject: >=0.8.1,<0.11);
+    another one gets a warning, not an error."""
+    assert _xla.check_jax_version(jax.__version__)
+    assert _xla.check_jax_version("0.8.1") and _xla.check_jax_version("0.10.9rc1")
+    for version in ("0.8.0", "0.11.0", "1.0"):
+        with pytest.warns(RuntimeWarning, match="tested with JAX"):
+            assert not _xla.check_jax_version(version)

@@ -1,13 +1,14 @@
 """Write docs/configuration.md, the configuration and command-line reference, from the code.
 
 Every key, default and choice in the generated page comes from piezojax's own tables: the
-module-level key tables (``config._SIM_KEYS``, ``config._INITIAL_KEYS``, ``config.SIGNALS``,
-``sweep._SWEEP_KEYS``, ``tune._TUNE_KEYS``, ``fit_config._MODEL_KEYS``, ...), the defaults of
-the dataclasses the keys fill (``SweepSpec``, ``TuneSpec``, ``Objective``, ``AttackSpec``,
-``FitOptions``, ``ParamSpec``, ``DisturbanceFamily``, ...), the defaults a minimal configuration
-parses to, the fit models' parameter specs (``id_models.MODELS``) and the CLI's registry of
-subcommands (``cli_common.SUBCOMMANDS``). Where a check lists its allowed keys only inline, the list is
-read from the error the code raises for an unknown key, so it is still the code's list.
+module-level key tables of ``piezojax.config`` (``simulation._SIM_KEYS``,
+``simulation._INITIAL_KEYS``, ``simulation.SIGNALS``, ``sweep._SWEEP_KEYS``, ``tune._TUNE_KEYS``,
+``fit._MODEL_KEYS``, ...), the defaults of the dataclasses the keys fill (``SweepSpec``,
+``TuneSpec``, ``Objective``, ``AttackSpec``, ``FitOptions``, ``ParamSpec``,
+``DisturbanceFamily``, ...), the defaults a minimal configuration parses to, the fit models'
+parameter specs (``piezojax.identify.models.MODELS``) and the CLI's registry of subcommands
+(``piezojax.cli.common.SUBCOMMANDS``). Where a check lists its allowed keys only inline, the list
+is read from the error the code raises for an unknown key, so it is still the code's list.
 
 What is written here by hand is the one-line meaning of each key (``MEANING`` below). A key the
 code has and this file does not describe, or the reverse, stops the generator with a message
@@ -97,15 +98,16 @@ MEANING: dict[str, dict[str, str]] = {
         "Ts": "controller period of the sampled mode [s], a multiple of `dt` (unset: `dt`)",
         "dtype": '`"float64"` or `"float32"` (the CLI enables float64 for a float64 config)',
         "clip": "the published ±clip on h' and the observer's rates (paper mode)",
-        "checkpoint": "also checkpoint blocks of ⌈√N⌉ steps (long-horizon gradients: memory "
-        "O(√N), one more forward pass)",
+        "checkpoint": "gradients by the reverse pass with checkpointed blocks of ⌈√N⌉ steps "
+        "(long horizons: memory O(√N), one more forward pass; `Reverse(checkpoint=True)`)",
         "remat_step": "reverse mode recomputes each step from its start state instead of "
-        "storing its intermediate values",
+        "storing its intermediate values (`Reverse(remat=...)`)",
         "forward_sensitivity_max": "gradients w.r.t. at most this many scalars use forward "
         "sensitivities (unset: 4 in the paper mode, 0 in the sampled mode; "
-        "[performance](performance.md))",
+        "`ForwardSensitivity(max_scalars=...)`, [performance](performance.md#gradients))",
         "forward_sensitivity_width": "more scalars too while scalars × batch ≤ this width "
-        "(unset: 128 in the paper mode, 8 with the small-loop kernels, 0 in the sampled mode)",
+        "(unset: 128 in the paper mode, 8 with the small-loop kernels, 0 in the sampled mode; "
+        "`ForwardSensitivity(width=...)`)",
     },
     "signal": {
         "squdel": "the letter's square-wave approximation cos(ωt)/√(κ² sin²(ωt) + cos²(ωt)), "
@@ -433,7 +435,7 @@ def simulate_sections() -> list[str]:
     from piezojax.models.observer import observer_gain
     from piezojax.models.params import PHYSICAL_NAMES
     from piezojax.sim.integrate import TABLEAUX
-    from piezojax.sim.loop import MODES, WIRINGS
+    from piezojax.sim.settings import MODES, WIRINGS
 
     base = _minimal()
     with _x64():
@@ -510,22 +512,24 @@ def simulate_sections() -> list[str]:
         f"`mode` is one of {choices(MODES)}; `method` one of {choices(TABLEAUX)}. "
         "The paper mode's wiring of the controller's \"u\" input "
         f"({choices(WIRINGS)}, [§3](model.md#3-controller)) is a `SimSettings` field, "
-        "`wiring`, set from Python; a configuration file runs the published wiring.",
+        "`wiring`, set from Python; a configuration file runs the published wiring. "
+        "`checkpoint`, `remat_step`, `forward_sensitivity_max` and "
+        "`forward_sensitivity_width` build the configuration's gradient strategy "
+        "(`Config.gradient`: `Auto()` when none is set), the `gradient=` argument of "
+        "`simulate` ([performance](performance.md#gradients)).",
         "",
     ]
     return out
 
 
 def scenario_sections(where: str) -> list[str]:
+    from piezojax.config.scenarios import _FAMILY_KEYS, _PLANT_KEYS, distribution_from_table
     from piezojax.studies.scenarios import (
-        _FAMILY_KEYS,
-        _PLANT_KEYS,
         FAMILIES,
         MIXED_FAMILIES,
         DisturbanceFamily,
         PlantUncertainty,
         ScenarioDistribution,
-        distribution_from_table,
     )
 
     top = _allowed_from_error(lambda: distribution_from_table({PROBE: 1}, where), where)
@@ -565,14 +569,15 @@ def scenario_sections(where: str) -> list[str]:
 
 def sweep_sections() -> list[str]:
     from piezojax.config import simulation as C
-    from piezojax.studies import sweep as S
+    from piezojax.config import sweep as CS
+    from piezojax.studies import grid as S
     from piezojax.studies.scenarios import ScenarioDistribution
 
     base = _minimal()
     sweep_defaults = _fields(S.SweepSpec)
     with _x64():
         axis = _allowed_from_error(
-            lambda: S.parse_sweep_config(_with(base, "sweep", {"axis": [{PROBE: 1}]})),
+            lambda: CS.parse_sweep_config(_with(base, "sweep", {"axis": [{PROBE: 1}]})),
             "sweep.axis",
         )
         cfg = C.parse_config(base)
@@ -600,7 +605,7 @@ def sweep_sections() -> list[str]:
         "### `[sweep]`",
         "",
     ]
-    out += table(key_rows("sweep", S._SWEEP_KEYS, sweep_defaults))
+    out += table(key_rows("sweep", CS._SWEEP_KEYS, sweep_defaults))
     out += ["### `[[sweep.axis]]`", "", "Give `values`, or `start`, `stop` and `num`.", ""]
     out += table(key_rows("axis", axis, {"log": False}))
     out += [
@@ -622,12 +627,15 @@ def sweep_sections() -> list[str]:
 def tune_sections() -> list[str]:
     # ``piezojax.tune`` is also the name of the public function: import the module by path
     T = importlib.import_module("piezojax.studies.tune")
+    G = importlib.import_module("piezojax.studies.gains")
+    O = importlib.import_module("piezojax.studies.objective")
+    TC = importlib.import_module("piezojax.config.tune")
 
     spec_defaults = _fields(T.TuneSpec)
-    spec_defaults["margin"] = _fields(T.GainMap)["margin"]
+    spec_defaults["margin"] = _fields(G.GainMap)["margin"]
     set_defaults = dict(train=spec_defaults["n_train"], validation=spec_defaults["n_validation"],
                         test=spec_defaults["n_test"])  # fmt: skip
-    objective = _fields(T.Objective)
+    objective = _fields(O.Objective)
     out = [
         "## Tuning configurations",
         "",
@@ -638,21 +646,21 @@ def tune_sections() -> list[str]:
         "### `[tune]`",
         "",
     ]
-    out += table(key_rows("tune", T._TUNE_KEYS, spec_defaults))
+    out += table(key_rows("tune", TC._TUNE_KEYS, spec_defaults))
     out += [
-        f"Tunable gains, in the order the feasible map computes them: {choices(T.ORDER)}. "
-        f"The observer's are {choices(T.OBSERVER_GAINS)}; the laws read: "
-        + "; ".join(f"`{k}` {choices(v)}" for k, v in T.LAW_GAINS.items())
+        f"Tunable gains, in the order the feasible map computes them: {choices(G.ORDER)}. "
+        f"The observer's are {choices(G.OBSERVER_GAINS)}; the laws read: "
+        + "; ".join(f"`{k}` {choices(v)}" for k, v in G.LAW_GAINS.items())
         + f". `schedule`: {choices(T.SCHEDULES)}; `aggregate`: {choices(T.AGGREGATES)}.",
         "",
         "### `[tune.sets]`",
         "",
     ]
-    out += table(key_rows("sets", T._SET_KEYS, set_defaults))
+    out += table(key_rows("sets", TC._SET_KEYS, set_defaults))
     out += ["### `[tune.objective]`", "", "`piezojax.Objective`.", ""]
     out += table(key_rows("objective", tuple(objective), objective))
     out += ["### `[tune.random_search]`", "", "Read by `experiments/tune_paper.py`.", ""]
-    out += table(key_rows("random_search", T._RANDOM_KEYS, {}))
+    out += table(key_rows("random_search", TC._RANDOM_KEYS, {}))
     out += [
         "`[tune.scenarios]` takes the keys of the scenario distribution "
         "([above](#the-scenario-distribution-sweepscenarios-tunescenarios)).",
@@ -662,7 +670,7 @@ def tune_sections() -> list[str]:
 
 
 def attack_sections() -> list[str]:
-    from piezojax.cli.sweep import parse_attack_config
+    from piezojax.config.attack import parse_attack_config
     from piezojax.studies.attack import AttackSpec
 
     base = _minimal()
@@ -686,7 +694,7 @@ def attack_sections() -> list[str]:
 
 def fit_sections() -> list[str]:
     from piezojax.config import fit as F
-    from piezojax.identify.engine import INPUT_SAMPLINGS, FitOptions, ParamSpec
+    from piezojax.identify.model import INPUT_SAMPLINGS, FitOptions, ParamSpec
     from piezojax.identify.models import MODELS
     from piezojax.sim.integrate import TABLEAUX
 
@@ -757,7 +765,7 @@ def fit_sections() -> list[str]:
 
 
 def compare_sections() -> list[str]:
-    from piezojax.identify.compare import _COMPARE_KEYS
+    from piezojax.config.compare import _COMPARE_KEYS
 
     out = [
         "## Compare configurations",

@@ -1,22 +1,20 @@
-r"""XLA:CPU's small-loop kernels: one process-wide setting, the loop 3-4x faster at small batches.
+r"""XLA:CPU's small-loop kernels: one process-wide setting that makes the loop of a small batch
+one kernel instead of hundreds of dispatched thunks per step.
 
 XLA:CPU runs a compiled program as a sequence of *thunks* (one per fused loop, conditional,
-copy, ...) and pays a dispatch of about 50 ns for each. A ``while`` loop whose body moves few
-bytes per iteration is instead compiled into one kernel (its ``SmallWhileLoopHoistingPass``:
-the loop becomes a ``call`` tagged ``xla_cpu_small_call``) in which a fused loop costs what its
-arithmetic does. In jaxlib 0.10 the byte threshold of that pass is so small that the closed
-loop's scan never qualifies, and a simulation of one scenario is a few hundred thunks per step.
-The threshold is a backend option, ``xla_cpu_small_while_loop_byte_threshold``, which XLA reads
-from ``XLA_FLAGS`` once, when JAX starts its CPU backend; it cannot be set per compilation (the
-compile options do not take map-valued options).
+copy, ...) and pays a dispatch for each. A ``while`` loop whose body moves few bytes per
+iteration is instead compiled into one kernel (its ``SmallWhileLoopHoistingPass``: the loop
+becomes a ``call`` tagged ``xla_cpu_small_call``) in which a fused loop costs what its arithmetic
+does. XLA's own byte threshold for that pass is so small that the closed loop's scan never
+qualifies. The threshold is a backend option, ``xla_cpu_small_while_loop_byte_threshold``, which
+XLA reads from ``XLA_FLAGS`` once, when JAX starts its CPU backend; it cannot be set per
+compilation (the compile options do not take map-valued options).
 
-Measured with ``benchmarks/bench_simulate.py`` (paper scenario, float64, 10 s): at
-``SMALL_LOOP_BYTES`` the forward pass at batch 1 takes 7 ms instead of 27-28 ms, and every
-gradient at batch 1 is 1.5-3.8 forward passes. The forward scan's body moves 4-5 kB per
-scenario and step, so its loops of up to about 200 scenarios become one kernel (192 measured)
-and larger batches keep the thunks (at batch 256 and 1024 the kernel measured 17-20 % slower
-than the thunks, which run independent loops on both cores); the reverse pass's loops move more
-(every parameter's, at batch 64, 16-31 kB per scenario: they keep the thunks).
+``SMALL_LOOP_BYTES`` is chosen so that the forward scan of a batch of up to about 200 scenarios
+becomes one kernel, and wider batches, where the thunks run independent loops on both cores and
+were faster, keep the thunks; a gradient's loops move more per step and keep the thunks too
+(docs/performance.md; the measurements are in benchmarks/RESULTS.md, "XLA:CPU's small-loop
+kernels").
 
 Like float64, this is the user's choice and the library never sets it on import: the CLI, the
 experiments and the test suite call ``use_small_loops`` before their first computation, and a
@@ -29,6 +27,8 @@ from __future__ import annotations
 import os
 import re
 import warnings
+
+from piezojax._xla import internals
 
 #: the byte threshold ``use_small_loops`` sets: forward loops of up to ~200 scenarios become kernels
 SMALL_LOOP_BYTES = 1_000_000
@@ -46,19 +46,14 @@ def small_loop_threshold(flags: str | None = None) -> int | None:
 def small_loops_active(flags: str | None = None) -> bool:
     """Whether ``flags`` (default ``XLA_FLAGS``) turn XLA:CPU's small-loop kernels on for the
     closed loop's scan: a threshold of at least 100 kB, at which one scenario's simulation and
-    its gradient's loops become kernels. What the forward-sensitivity defaults of
-    ``SimSettings`` follow."""
+    its gradient's loops become kernels. What the forward-sensitivity width of
+    ``gradients.Auto`` follows (``gradients.strategy.small_loops``)."""
     threshold = small_loop_threshold(flags)
     return threshold is not None and threshold >= 100_000
 
 
 def _backend_started() -> bool:
-    try:
-        from jax._src import xla_bridge
-
-        return bool(xla_bridge.backends_are_initialized())
-    except (ImportError, AttributeError):  # a JAX without the query: assume it has not
-        return False
+    return internals.backends_are_initialized()
 
 
 def use_small_loops(threshold: int = SMALL_LOOP_BYTES) -> bool:

@@ -53,7 +53,7 @@ from piezojax.cli.common import (
 )
 from piezojax.config.common import ConfigError
 from piezojax.io import OutputExistsError, discard_all, remove_recreated
-from piezojax.sim.loop import SimulationDiverged
+from piezojax.sim.diagnostics import SimulationDiverged
 
 
 class _Parser(argparse.ArgumentParser):
@@ -137,7 +137,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if getattr(args, "_run", None) is None:
         parser.print_help(sys.stderr)
         return EXIT_USAGE
-    use_small_loops()  # XLA:CPU's one-kernel loops, before the first computation (xla_flags)
+    use_small_loops()  # XLA:CPU's one-kernel loops, before the first computation (piezojax._xla.flags)
     if threading.current_thread() is not threading.main_thread():
         return _run(args)  # no signals to handle off the main thread
     result: list[int] = []

@@ -1,7 +1,7 @@
 """``piezojax compare`` (registered into ``piezojax.cli``).
 
 ``compare CONFIG.toml [CONFIG2.toml ...] --out DIR [--data FILE.csv] [--force]``
-    Fit several models on the same record and split (``piezojax.compare``) and write
+    Fit several models on the same record and split (``piezojax.identify.compare``) and write
     ``DIR/compare.json`` (the table, every model's fitted parameters, error bars, physical
     parameters, warnings and configuration), ``DIR/compare.csv`` and ``DIR/compare.md`` (the
     table: training and held-out NRMSE, free parameters, AIC, BIC, wall time) and
@@ -22,13 +22,9 @@ import jax
 
 from piezojax import __version__
 from piezojax.cli.common import EXIT_OK, FORCE, OUT, arg, output_dir, path_arg, subcommand
+from piezojax.config.compare import load_compare_config
 from piezojax.config.fit import peek_fit_dtype
-from piezojax.identify.compare import (
-    compare_models,
-    load_compare_config,
-    save_comparison,
-    table_markdown,
-)
+from piezojax.identify.compare import compare_models, save_comparison, table_markdown
 
 CONFIGS = arg("configs", type=path_arg, nargs="+", metavar="CONFIG.toml",
               help="a compare file ([compare] table) or one or more fit configurations")  # fmt: skip

@@ -1,7 +1,7 @@
 """``piezojax fit`` and ``piezojax predict`` (registered into ``piezojax.cli``).
 
 ``fit CONFIG.toml [--data FILE.csv] --out DIR [--force]``
-    Fit the model of CONFIG.toml (``piezojax.fit_config``) to one record and write
+    Fit the model of CONFIG.toml (``piezojax.config.fit``) to one record and write
     ``DIR/fit.json`` (``model``, ``params`` (all, fixed ones too), ``std_errors``,
     ``correlation``, ``rmse``, ``nrmse``, ``iterations``, ``wall_time_s``, ``gauge``, the
     identifiability diagnostics and the ``settings`` that ``predict`` needs),
@@ -40,9 +40,10 @@ from piezojax.cli.common import (
 )
 from piezojax.config.common import ConfigError
 from piezojax.config.fit import load_fit_config, peek_fit_dtype
-from piezojax.identify.engine import fit, predict
+from piezojax.identify.engine import fit
 from piezojax.identify.models import get_model
 from piezojax.identify.records import load_record, unit_factor
+from piezojax.identify.simulate import predict
 from piezojax.io import write_bytes, write_csv, write_json
 
 DATA = arg("--data", type=path_arg, metavar="FILE.csv",

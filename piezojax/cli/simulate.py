@@ -16,8 +16,9 @@ import numpy as np
 from piezojax import __version__
 from piezojax.cli.common import CONFIG, EXIT_OK, FORCE, OUT, load, output_dir, subcommand
 from piezojax.io import write_bytes, write_csv, write_json
-from piezojax.sim.loop import SIGNAL_NAMES, simulate
 from piezojax.sim.metrics import trajectory_metrics
+from piezojax.sim.run import simulate
+from piezojax.sim.settings import SIGNAL_NAMES
 
 
 def _scalar(x) -> Any:
@@ -42,7 +43,7 @@ def run_simulate(args: argparse.Namespace) -> int:
     staged = output_dir(args, args.config)
     s = config.settings
     start = time.perf_counter()
-    traj = simulate(config.params, config.scenario, s)
+    traj = simulate(config.params, config.scenario, s, gradient=config.gradient)
     signals = {k: np.asarray(traj.signals[k]) for k in SIGNAL_NAMES if k in traj.signals}
     wall = time.perf_counter() - start
     ctl = config.params.controller

@@ -1,14 +1,14 @@
 """``piezojax sweep`` and ``piezojax attack`` (registered into ``piezojax.cli``'s subcommands).
 
 ``sweep CONFIG.toml --out DIR [--force] [--limit N] [--no-progress] [--distributed ...]``
-    A Monte Carlo / grid sweep (``piezojax.sweep``): writes ``DIR/sweep.csv`` (one row per
-    scenario: index, grid cell and draw, grid values, the drawn plant and disturbance gain,
+    A Monte Carlo / grid sweep (``piezojax.studies.sweep``): writes ``DIR/sweep.csv`` (one row
+    per scenario: index, grid cell and draw, grid values, the drawn plant and disturbance gain,
     every metric and design condition), ``DIR/summary.json`` (overall and per-cell probability
     that |e| < l held, quantiles, failing scenarios, throughput), ``DIR/config.toml`` (the input,
     verbatim) and figures (``p_barrier.png``, ``histograms.png``, ``worst.png``).
 
 ``attack CONFIG.toml --out DIR [--force]``
-    Worst-case disturbance search (``piezojax.attack``): writes ``DIR/attack.json``,
+    Worst-case disturbance search (``piezojax.studies.attack``): writes ``DIR/attack.json``,
     ``DIR/worst_disturbance.csv`` (the worst trajectory), ``DIR/config.toml`` and figures.
 """
 
@@ -88,10 +88,10 @@ def run_sweep_command(args: argparse.Namespace) -> int:
     write into DIR: sweep.csv (one row per scenario), summary.json (probability that |e| < l
     held, quantiles of max|e| and iae, failing scenarios, throughput), config.toml (verbatim)
     and PNG figures (probability map, histograms, worst trajectories)."""
+    from piezojax.config.sweep import parse_sweep_config
     from piezojax.plots import sweep as sweep_plots
-    from piezojax.sim.loop import simulate
+    from piezojax.sim.run import simulate
     from piezojax.studies.sweep import (
-        parse_sweep_config,
         probability_map,
         reproduce,
         run_sweep,
@@ -152,46 +152,6 @@ def run_sweep_command(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
-def _attack_keys() -> tuple[str, ...]:
-    from piezojax.studies.attack import AttackSpec
-
-    return tuple(f.name for f in dataclasses.fields(AttackSpec))
-
-
-def parse_attack_config(raw: dict):
-    """The base ``Config`` (every section but ``[attack]``) and an ``AttackSpec`` from
-    ``[attack]`` (keys: the fields of ``piezojax.attack.AttackSpec``, plus ``random_search =
-    true|false``)."""
-    from piezojax.config.simulation import parse_config
-    from piezojax.studies.attack import AttackSpec
-
-    raw = dict(raw)
-    if "attack" not in raw:
-        raise ConfigError(
-            "missing section [attack] (an attack config is a simulate config plus it)"
-        )
-    at = dict(raw.pop("attack"))
-    rs = at.pop("random_search", True)
-    if not isinstance(rs, bool):
-        raise ConfigError(f"'attack.random_search' must be true or false, got {rs!r}")
-    for k in at:
-        if k not in _attack_keys():
-            raise ConfigError(f"unknown key 'attack.{k}'; allowed: {', '.join(_attack_keys())}, "
-                              "random_search")  # fmt: skip
-    config = parse_config(raw)
-    try:
-        spec = AttackSpec(**at)
-    except (TypeError, ValueError) as err:
-        raise ConfigError(f"[attack]: {err}") from None
-    from piezojax.studies.attack import check_attack
-
-    try:  # knots within the horizon, starts that fit in memory
-        check_attack(spec, config.settings, np.dtype(config.dtype).itemsize)
-    except ValueError as err:
-        raise ConfigError(str(err)) from None
-    return config, spec, rs
-
-
 def _attack_line(r: dict, method: str) -> str:
     verdict = "BROKEN" if r["broken"] else "held"
     return (f"  {method:>6}: bound {r['bound']:.4g} mN/s (rate {r['rate_bound']:.4g} mN/s^2): "
@@ -207,6 +167,7 @@ def run_attack_command(args: argparse.Namespace) -> int:
     bisect on the bound for the smallest one that breaks |e| < l, compare with the best of as many
     random disturbances, and write into DIR: attack.json, worst_disturbance.csv (the worst
     trajectory found), config.toml (verbatim) and PNG figures."""
+    from piezojax.config.attack import parse_attack_config
     from piezojax.plots import sweep as sweep_plots
     from piezojax.studies.attack import bisect, gradient_attack, random_search, simulate_knots
 
@@ -221,7 +182,8 @@ def run_attack_command(args: argparse.Namespace) -> int:
 
     print(f"attack on {args.config}: {spec.starts} starts x {spec.iterations} iterations per "
           f"bound, t_end = {s.t_end:g} s, knots every {spec.spacing:g} s")  # fmt: skip
-    res_a = bisect(lambda b: gradient_attack(p, sc, s, spec, b), spec, log("attack"))
+    grad = config.gradient
+    res_a = bisect(lambda b: gradient_attack(p, sc, s, spec, b, gradient=grad), spec, log("attack"))
     res_r = None
     if do_random:
         res_r = bisect(lambda b: random_search(p, sc, s, spec, b, budget), spec, log("random"))

@@ -1,7 +1,7 @@
 """``piezojax tune`` (registered into ``piezojax.cli``'s subcommands).
 
 ``tune CONFIG.toml --out DIR [--force] [--no-progress]``
-    Gradient tuning of controller and observer gains (``piezojax.tune``): writes
+    Gradient tuning of controller and observer gains (``piezojax.studies.tune``): writes
     ``DIR/tuned.toml`` (a complete simulate configuration with the tuned gains:
     ``piezojax simulate DIR/tuned.toml`` runs it), ``DIR/tune.json`` (history, initial and
     final gains, training/validation/test metrics before and after, simulation counts, wall
@@ -41,7 +41,7 @@ def tuned_toml(raw: dict, result) -> str:
     import tomli_w
 
     from piezojax.config.simulation import parse_config
-    from piezojax.studies.tune import tuned_config
+    from piezojax.config.tune import tuned_config
 
     cfg = tuned_config(raw, result.params_tuned, result.gains_tuned)
     text = "# Written by piezojax tune: the input configuration with the tuned gains.\n"
@@ -58,15 +58,10 @@ def run_tune_command(args: argparse.Namespace) -> int:
     the tuned gains), tune.json (history, gains, metrics of the training, validation and test
     sets before and after), config.toml (verbatim) and PNG figures (learning curve, test-set
     distributions, one trajectory before/after)."""
+    from piezojax.config.tune import parse_tune_config
     from piezojax.plots import tune as tune_plots
-    from piezojax.studies.tune import (
-        REPORTED,
-        SET_TAGS,
-        draw_set,
-        parse_tune_config,
-        trajectory,
-        tune,
-    )
+    from piezojax.studies.objective import REPORTED
+    from piezojax.studies.tune import SET_TAGS, draw_set, trajectory, tune
 
     raw, source = read_raw(args.config)
     config, spec, _ = parse_tune_config(raw)
@@ -76,7 +71,7 @@ def run_tune_command(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     sets = {k: draw_set(spec, k, config.params, config.scenario, s.t_end) for k in SET_TAGS}
     result = tune(spec, config.params, config.scenario, s, progress=progress, log=warn,
-                  sets=sets)  # fmt: skip
+                  sets=sets, gradient=config.gradient)  # fmt: skip
     text = tuned_toml(raw, result)
     out = staged.path
     l = float(config.params.controller.l)

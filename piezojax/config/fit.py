@@ -3,7 +3,7 @@ r"""Fit configurations (TOML) for ``piezojax fit``: parse, validate, default.
 Sections (unknown keys and sections raise :class:`~piezojax.config.ConfigError` naming them):
 
 ``[model]`` ``name`` (``force``, ``displacement``, ``oscillator``, or any other model of
-``id_models.MODELS``, e.g. those of ``hysteresis_models``), ``method`` (``rk4``,
+``piezojax.identify.models.MODELS``, e.g. those of ``piezojax.identify.hysteresis``), ``method`` (``rk4``,
 ``dopri5``, ``euler``; default ``rk4``), ``substeps`` (RK steps per sample, default 1),
 ``sampling`` (``zoh``, ``linear``, ``fourier``; default the model's), ``dtype`` (``float64``
 default, or ``float32``).
@@ -18,10 +18,13 @@ window simulated but excluded from the loss, default 0).
 (bounds; ``inf`` allowed), ``fixed`` (bool), ``scale``; keys left out keep the model's default.
 ``NAME = number`` is short for ``[params.NAME] value = number``.
 
-``[optimizer]`` every field of :class:`~piezojax.identify.FitOptions` except ``method``,
+``[optimizer]`` every field of :class:`~piezojax.identify.model.FitOptions` except ``method``,
 ``substeps``, ``sampling``, ``warmup``: ``warm_start_steps``, ``learning_rate``,
 ``max_iterations``, ``starts``, ``spread``, ``seed``, ``ftol``, ``xtol``, ``gtol``,
 ``correlation_warning``, ``progress``, ``chunk``.
+
+Key and number checks are those of ``config.common``; ``read_config`` reads a fit or compare
+configuration file (UTF-8 TOML, its errors naming the file).
 """
 
 from __future__ import annotations
@@ -30,10 +33,9 @@ import dataclasses
 import math
 import pathlib
 import tomllib
-from typing import Any
 
-from piezojax.config.common import ConfigError
-from piezojax.identify.engine import INPUT_SAMPLINGS, FitError, FitOptions, Model, ParamSpec
+from piezojax.config.common import ConfigError, check_keys, integer, number
+from piezojax.identify.model import INPUT_SAMPLINGS, FitError, FitOptions, Model, ParamSpec
 from piezojax.identify.models import MODELS
 from piezojax.sim.integrate import TABLEAUX
 
@@ -47,7 +49,8 @@ DEFAULT_COLUMNS = {
 
 def default_columns(model: Model) -> dict[str, str]:
     """Column names ``NAME_UNIT`` from the model's input and output (``time_s``,
-    ``voltage_V``, ``displacement_um`` for the displacement models of ``hysteresis_models``)."""
+    ``voltage_V``, ``displacement_um`` for the displacement models of
+    ``piezojax.identify.hysteresis``)."""
     return dict(time="time_s", input=f"{model.input_name}_{model.input_unit}",
                 output=f"{model.output_name}_{model.output_unit}")  # fmt: skip
 
@@ -102,46 +105,41 @@ class FitConfig:
                            model_units=units, **span)  # fmt: skip
 
 
-def _check_keys(section: str, table: Any, allowed) -> dict:
-    if not isinstance(table, dict):
-        raise ConfigError(f"'{section}' must be a table")
-    for k in table:
-        if k not in allowed:
-            raise ConfigError(f"unknown key '{section}.{k}'; allowed keys in [{section}]: "
-                              f"{', '.join(allowed)}")  # fmt: skip
-    return table
-
-
-def _num(key: str, x, *, finite=True) -> float:
-    if isinstance(x, bool) or not isinstance(x, (int, float)) or (finite and not math.isfinite(x)):
-        raise ConfigError(f"'{key}' must be a {'finite ' if finite else ''}number, got {x!r}")
-    if math.isnan(x):
-        raise ConfigError(f"'{key}' must be a number, got nan")
+def _bound(section: str, key: str, x) -> float:
+    """A number that may be infinite (a bound, a window's end), or ``ConfigError``."""
+    if isinstance(x, bool) or not isinstance(x, (int, float)) or math.isnan(x):
+        raise ConfigError(f"'{section}.{key}' must be a number, got {x!r}")
     return float(x)
 
 
-def _typed(key: str, x, kind: type):
-    if kind is bool:
-        if not isinstance(x, bool):
-            raise ConfigError(f"'{key}' must be true or false, got {x!r}")
-        return x
-    if kind is int:
-        if isinstance(x, bool) or not isinstance(x, int):
-            raise ConfigError(f"'{key}' must be an integer, got {x!r}")
-        return x
-    if kind is float:
-        return _num(key, x)
-    if kind is str:
-        if not isinstance(x, str):
-            raise ConfigError(f"'{key}' must be a string, got {x!r}")
-        return x
+def _flag(section: str, key: str, x) -> bool:
+    if not isinstance(x, bool):
+        raise ConfigError(f"'{section}.{key}' must be true or false, got {x!r}")
     return x
 
 
-def parse_fit_config(raw: dict, base: pathlib.Path | None = None) -> FitConfig:
-    """Validate a parsed TOML table; ``base`` is the folder relative data paths start from."""
-    _check_keys("<top level>", raw, ("model", "data", "params", "optimizer"))
-    m = _check_keys("model", raw.get("model", {}), _MODEL_KEYS)
+def _text(section: str, key: str, x) -> str:
+    if not isinstance(x, str):
+        raise ConfigError(f"'{section}.{key}' must be a string, got {x!r}")
+    return x
+
+
+#: How each ``[optimizer]`` key is checked: integers with their lower bound, positive numbers,
+#: numbers, and the flag.
+_OPT_INTEGERS = dict(warm_start_steps=0, max_iterations=1, starts=1, seed=0, chunk=1)
+_OPT_POSITIVE = ("learning_rate", "ftol", "xtol", "gtol")
+
+
+def _optimizer_value(k: str, v):
+    if k in _OPT_INTEGERS:
+        return integer("optimizer", k, v, _OPT_INTEGERS[k])
+    if k == "progress":
+        return _flag("optimizer", k, v)
+    return number("optimizer", k, v, positive=k in _OPT_POSITIVE)
+
+
+def _model_section(m: dict):
+    """The model, integrator, substeps, input sampling and dtype of ``[model]``."""
     if "name" not in m:
         raise ConfigError(f"missing key 'model.name' (one of {', '.join(MODELS)})")
     if m["name"] not in MODELS:
@@ -150,9 +148,7 @@ def parse_fit_config(raw: dict, base: pathlib.Path | None = None) -> FitConfig:
     method = m.get("method", "rk4")
     if method not in TABLEAUX:
         raise ConfigError(f"'model.method' must be one of {', '.join(TABLEAUX)}, got {method!r}")
-    substeps = _typed("model.substeps", m.get("substeps", 1), int)
-    if substeps < 1:
-        raise ConfigError(f"'model.substeps' must be >= 1, got {substeps}")
+    substeps = integer("model", "substeps", m.get("substeps", 1), 1)
     sampling = m.get("sampling", model.input_sampling)
     if sampling not in INPUT_SAMPLINGS:
         raise ConfigError(f"'model.sampling' must be one of {', '.join(INPUT_SAMPLINGS)}, got "
@@ -160,86 +156,103 @@ def parse_fit_config(raw: dict, base: pathlib.Path | None = None) -> FitConfig:
     dtype = m.get("dtype", "float64")
     if dtype not in ("float64", "float32"):
         raise ConfigError(f"'model.dtype' must be 'float64' or 'float32', got {dtype!r}")
+    return model, method, substeps, sampling, dtype
 
-    d = _check_keys("data", raw.get("data", {}), _DATA_KEYS)
+
+def _data_section(d: dict, model: Model, base: pathlib.Path | None):
+    """The ``DataSettings`` and the warm-up [s] of ``[data]``."""
     cols = dict(DEFAULT_COLUMNS.get(model.name) or default_columns(model))
     for role in ("time", "input", "output"):
         if role in d:
-            cols[role] = _typed(f"data.{role}", d[role], str)
+            cols[role] = _text("data", role, d[role])
     units = dict(time="s", input=model.input_unit, output=model.output_unit)
     for role in units:
         key = f"{role}_unit"
         if key in d:
-            units[role] = _typed(f"data.{key}", d[key], str)
+            units[role] = _text("data", key, d[key])
     file = None
     if "file" in d:
-        file = pathlib.Path(_typed("data.file", d["file"], str))
+        file = pathlib.Path(_text("data", "file", d["file"]))
         if base is not None and not file.is_absolute():
             file = base / file
-    t_start = _num("data.t_start", d.get("t_start", -math.inf), finite=False)
-    t_end = _num("data.t_end", d.get("t_end", math.inf), finite=False)
+    t_start = _bound("data", "t_start", d.get("t_start", -math.inf))
+    t_end = _bound("data", "t_end", d.get("t_end", math.inf))
     if not t_start < t_end:
         raise ConfigError(f"'data.t_start' ({t_start}) must be < 'data.t_end' ({t_end})")
-    warmup = _num("data.warmup", d.get("warmup", 0.0))
-    if warmup < 0:
-        raise ConfigError(f"'data.warmup' must be >= 0, got {warmup}")
+    warmup = number("data", "warmup", d.get("warmup", 0.0), nonnegative=True)
+    data = DataSettings(file, cols["time"], cols["input"], cols["output"], units, t_start, t_end)
+    return data, warmup
 
+
+def _param_spec(s: ParamSpec, table) -> ParamSpec:
+    """``s`` with the keys of ``[params.NAME]`` (or ``NAME = number``) applied, checked."""
+    name = s.name
+    section = f"params.{name}"
+    if not isinstance(table, dict):
+        table = dict(value=table)
+    check_keys(section, table, _PARAM_KEYS)
+    kw = dict(value=s.value, lower=s.lower, upper=s.upper, fixed=s.fixed, scale=s.scale)
+    for k in ("value", "scale"):
+        if k in table:
+            kw[k] = number(section, k, table[k])
+    for k in ("lower", "upper"):
+        if k in table:
+            kw[k] = _bound(section, k, table[k])
+    if "fixed" in table:
+        kw["fixed"] = _flag(section, "fixed", table["fixed"])
+    spec = ParamSpec(name, **kw)
+    try:
+        spec.check()
+    except FitError as err:
+        raise ConfigError(f"[params.{name}]: {err}") from None
+    return spec
+
+
+def _params_section(params, model: Model) -> dict[str, ParamSpec]:
+    """The model's default specs with ``[params]`` applied."""
     specs = model.default_specs()
-    params = raw.get("params", {})
     if not isinstance(params, dict):
         raise ConfigError("'params' must be a table of [params.NAME] tables")
     for name, table in params.items():
         if name not in specs:
             raise ConfigError(f"unknown parameter 'params.{name}' for model '{model.name}'; its "
                               f"parameters are {', '.join(model.param_names)}")  # fmt: skip
-        if not isinstance(table, dict):
-            table = dict(value=table)
-        _check_keys(f"params.{name}", table, _PARAM_KEYS)
-        s = specs[name]
-        kw = dict(value=s.value, lower=s.lower, upper=s.upper, fixed=s.fixed, scale=s.scale)
-        for k in ("value", "scale"):
-            if k in table:
-                kw[k] = _num(f"params.{name}.{k}", table[k])
-        for k in ("lower", "upper"):
-            if k in table:
-                kw[k] = _num(f"params.{name}.{k}", table[k], finite=False)
-        if "fixed" in table:
-            kw["fixed"] = _typed(f"params.{name}.fixed", table["fixed"], bool)
-        spec = ParamSpec(name, **kw)
-        try:
-            spec.check()
-        except FitError as err:
-            raise ConfigError(f"[params.{name}]: {err}") from None
-        specs[name] = spec
+        specs[name] = _param_spec(specs[name], table)
+    return specs
 
-    o = _check_keys("optimizer", raw.get("optimizer", {}), _OPT_KEYS)
-    kinds = dict(warm_start_steps=int, learning_rate=float, max_iterations=int, starts=int,
-                 spread=float, seed=int, ftol=float, xtol=float, gtol=float,
-                 correlation_warning=float, progress=bool, chunk=int)  # fmt: skip
-    okw = {k: _typed(f"optimizer.{k}", v, kinds[k]) for k, v in o.items()}
-    for k in ("warm_start_steps", "max_iterations", "starts", "chunk"):
-        if k in okw and okw[k] < (0 if k == "warm_start_steps" else 1):
-            raise ConfigError(f"'optimizer.{k}' must be >= {0 if k == 'warm_start_steps' else 1}")
-    for k in ("learning_rate", "ftol", "xtol", "gtol"):
-        if k in okw and okw[k] <= 0:
-            raise ConfigError(f"'optimizer.{k}' must be > 0, got {okw[k]}")
+
+def parse_fit_config(raw: dict, base: pathlib.Path | None = None) -> FitConfig:
+    """Validate a parsed TOML table; ``base`` is the folder relative data paths start from."""
+    check_keys("<top level>", raw, ("model", "data", "params", "optimizer"))
+    m = check_keys("model", raw.get("model", {}), _MODEL_KEYS)
+    model, method, substeps, sampling, dtype = _model_section(m)
+    d = check_keys("data", raw.get("data", {}), _DATA_KEYS)
+    data, warmup = _data_section(d, model, base)
+    specs = _params_section(raw.get("params", {}), model)
+    o = check_keys("optimizer", raw.get("optimizer", {}), _OPT_KEYS)
+    okw = {k: _optimizer_value(k, v) for k, v in o.items()}
     options = FitOptions(method=method, substeps=substeps, sampling=sampling, warmup=warmup,
                          **okw)  # fmt: skip
-    data = DataSettings(file, cols["time"], cols["input"], cols["output"], units, t_start, t_end)
     return FitConfig(model, specs, options, data, dtype, raw)
+
+
+def read_config(path: str | pathlib.Path, what: str = "a fit configuration") -> dict:
+    """The TOML mapping of a configuration file, or ``ConfigError`` naming the file once when
+    it is not UTF-8 text or not valid TOML (``what`` says what the file should be)."""
+    path = pathlib.Path(path)
+    try:
+        return tomllib.loads(path.read_text(encoding="utf-8"))
+    except UnicodeDecodeError as err:
+        raise ConfigError(f"{path}: not a UTF-8 text file (byte {err.start} cannot be decoded); "
+                          f"{what} is TOML text") from None  # fmt: skip
+    except tomllib.TOMLDecodeError as err:
+        raise ConfigError(f"{path}: not valid TOML: {err}") from None
 
 
 def load_fit_config(path: str | pathlib.Path) -> FitConfig:
     """Read and validate a fit configuration file."""
     path = pathlib.Path(path)
-    try:
-        raw = tomllib.loads(path.read_text(encoding="utf-8"))
-    except UnicodeDecodeError as err:
-        raise ConfigError(f"{path}: not a UTF-8 text file (byte {err.start} cannot be decoded); "
-                          "a fit configuration is TOML text") from None  # fmt: skip
-    except tomllib.TOMLDecodeError as err:
-        raise ConfigError(f"{path}: not valid TOML: {err}") from None
-    return parse_fit_config(raw, base=path.resolve().parent)
+    return parse_fit_config(read_config(path), base=path.resolve().parent)
 
 
 def peek_fit_dtype(path: str | pathlib.Path) -> str:
@@ -252,4 +265,5 @@ def peek_fit_dtype(path: str | pathlib.Path) -> str:
         return "float64"
 
 
-__all__ = ["DEFAULT_COLUMNS", "DataSettings", "FitConfig", "load_fit_config", "parse_fit_config"]
+__all__ = ["DEFAULT_COLUMNS", "DataSettings", "FitConfig", "load_fit_config", "parse_fit_config",
+           "peek_fit_dtype", "read_config"]  # fmt: skip

@@ -7,7 +7,8 @@ controller assume, default = the plant), ``[observer]`` (``theta l_o k_o`` or ``
 ``k_o``), ``[controller]`` (``kind feedback l k1 k2 L1 M1 L2 M2 k_p k_i beta alpha sign_eps``),
 ``[reference]`` and ``[disturbance]`` (``kind`` and that kind's keys), ``[initial]``
 (``f h f_hat h_hat delta_hat allow_outside_barrier``), ``[simulation]`` (``t_end dt mode method
-Ts dtype clip checkpoint remat_step forward_sensitivity_max forward_sensitivity_width``).
+Ts dtype clip checkpoint remat_step forward_sensitivity_max forward_sensitivity_width``; the last
+four build ``Config.gradient``, the gradient strategy, ``gradients.strategy.from_settings``).
 Unknown keys and missing required keys raise ``ConfigError`` naming the key.
 """
 
@@ -21,6 +22,7 @@ import jax
 import jax.numpy as jnp
 
 from piezojax.config.common import ConfigError, check_keys, number, read_toml
+from piezojax.gradients.strategy import Auto, Strategy, from_settings
 from piezojax.models.controllers import (
     CONTROLLER_KINDS,
     FEEDBACKS,
@@ -32,7 +34,8 @@ from piezojax.models.observer import ObserverGains, check_observer, k_o_for_K3
 from piezojax.models.params import PHYSICAL_NAMES, PlantParams, check_plant, parameter_set
 from piezojax.models.signals import Constant, PaperDisturbance, Squdel, Step, SumOfSines
 from piezojax.sim.integrate import TABLEAUX
-from piezojax.sim.loop import MODES, LoopParams, Scenario, SimSettings
+from piezojax.sim.loop import LoopParams, Scenario
+from piezojax.sim.settings import MODES, SimSettings
 
 SECTIONS = ("plant", "model", "observer", "controller", "reference", "disturbance", "initial",
             "simulation")  # fmt: skip
@@ -57,13 +60,15 @@ _INITIAL_KEYS = dict(f=1.5, h=2.0, f_hat=0.0, h_hat=0.0, delta_hat=0.0, allow_ou
 
 @dataclasses.dataclass(frozen=True)
 class Config:
-    """A validated configuration: the loop's pytrees, its static settings and the raw TOML."""
+    """A validated configuration: the loop's pytrees, its static settings, the raw TOML and the
+    gradient strategy of its ``[simulation]`` gradient keys (``gradient=`` of ``simulate``)."""
 
     params: LoopParams
     scenario: Scenario
     settings: SimSettings
     dtype: str
     raw: dict
+    gradient: Strategy = Auto()
 
 
 def _plant(section: str, table: dict, dtype, default: PlantParams | None) -> PlantParams:
@@ -158,12 +163,14 @@ def parse_config(raw: dict) -> Config:
         if not isinstance(sim[k], bool):
             raise ConfigError(f"'simulation.{k}' must be true or false, got {sim[k]!r}")
     try:
-        settings = SimSettings(
-            t_end=float(sim["t_end"]), dt=float(sim["dt"]), mode=sim["mode"], method=sim["method"],
-            Ts=None if sim["Ts"] is None else float(sim["Ts"]), clip=float(sim["clip"]),
+        gradient = from_settings(
             checkpoint=sim["checkpoint"], remat_step=sim["remat_step"],
             forward_sensitivity_max=sim["forward_sensitivity_max"],
             forward_sensitivity_width=sim["forward_sensitivity_width"],
+        )  # fmt: skip
+        settings = SimSettings(
+            t_end=float(sim["t_end"]), dt=float(sim["dt"]), mode=sim["mode"], method=sim["method"],
+            Ts=None if sim["Ts"] is None else float(sim["Ts"]), clip=float(sim["clip"]),
         )  # fmt: skip
     except ValueError as err:
         raise ConfigError(str(err)) from None
@@ -233,7 +240,8 @@ def parse_config(raw: dict) -> Config:
                 "initial.allow_outside_barrier = true to run it anyway"
             )
     params = LoopParams(plant=plant, model=model, observer=observer, controller=controller)
-    return Config(params=params, scenario=scenario, settings=settings, dtype=sim["dtype"], raw=raw)
+    return Config(params=params, scenario=scenario, settings=settings, dtype=sim["dtype"], raw=raw,
+                  gradient=gradient)  # fmt: skip
 
 
 def split_config(raw: dict, section: str, allowed, what: str) -> tuple[Config, dict]:

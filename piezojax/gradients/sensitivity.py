@@ -1,11 +1,11 @@
 r"""Forward sensitivities under reverse mode: ``jax.grad`` w.r.t. a few scalars in one forward pass.
 
-Reverse mode through the closed loop costs 3.6-5 forward passes on XLA:CPU whatever is
-differentiated (``benchmarks/bench_simulate.py``): the backward scan recomputes each step and
-writes every cotangent as its own small loop. Forward mode carries one tangent per input scalar
-alongside the state instead, and for a few scalars that is cheaper (the batch-1 loop's cost is
-the number of loops per step, not their width). ``forward_sensitive`` gives a function a custom
-JVP that, where at most ``max_scalars`` input scalars are perturbed, computes the Jacobian
+Reverse mode through the closed loop costs several forward passes on XLA:CPU whatever is
+differentiated: the backward scan recomputes each step and writes every cotangent as its own
+small loop. Forward mode carries one tangent per input scalar alongside the state instead, and
+for a few scalars that is cheaper (the batch-1 loop's cost is the number of loops per step, not
+their width; benchmarks/RESULTS.md). ``forward_sensitive`` gives a function a custom JVP that,
+where at most ``max_scalars`` input scalars are perturbed, computes the Jacobian
 $J = \partial y / \partial \theta$ of every output with respect to them in its primal part (one
 ``vmap`` of ``jax.jvp`` over the basis) and applies it as the linear map $J\,\dot\theta$;
 reverse mode then transposes only that product ($\bar\theta = J^\top \bar y$). This is the
@@ -16,12 +16,13 @@ each perturbed leaf reaches: an output that none reaches gets a zero tangent, so
 tangents are batched under ``vmap`` only where the values are (``_dependencies``).
 
 How many scalars are worth it depends on the batch: at batch 1 the loop's cost is its number of
-small loops and one more tangent costs little, at batch 64 each tangent costs about a forward
-pass. Beyond ``max_scalars`` the rule therefore also takes forward sensitivities while
+small loops and one more tangent costs little, in a large batch each tangent costs about a
+forward pass. Beyond ``max_scalars`` the rule therefore also takes forward sensitivities while
 (scalars) x (batch) stays within ``width``, the batch being the product of the sizes of the
 ``vmap``-s that the rule can see enclosing it (``_batch_size``), and the Jacobian within
 ``max_entries`` numbers. Past ``CHUNK`` members the pass runs in chunks of ``CHUNK``
-(``_in_chunks``): at batch 1024 its per-step working set no longer fits the cache.
+(``_in_chunks``), whose per-step working set stays in cache. Which limits a simulation uses is
+the gradient strategy's choice (``piezojax.gradients.strategy``).
 
 The derivatives are those of the function itself in either case (tested against the reverse
 pass to roundoff); the cost moves from the backward pass to the forward one, and the memory of
@@ -38,8 +39,8 @@ import jax.numpy as jnp
 import numpy as np
 from jax.custom_batching import custom_vmap
 from jax.custom_derivatives import SymbolicZero
-from jax.extend.core import jaxpr_as_fun
-from jax.interpreters import partial_eval as pe
+
+from piezojax._xla.internals import inputs_read, jaxpr_as_fun
 
 
 def _is_zero(t) -> bool:
@@ -95,7 +96,7 @@ def _dependencies(jaxpr, n_leaves: int, n_live: int, n_floats: int) -> list[list
 def _inputs_read(jaxpr, out: int) -> list[bool]:
     """For each input of ``jaxpr``, whether output ``out`` reads it."""
     n_out = len(jaxpr.outvars)
-    return pe.dce_jaxpr(jaxpr, [o == out for o in range(n_out)])[1]
+    return inputs_read(jaxpr, [o == out for o in range(n_out)])
 
 
 def reached(fun: Callable, args: tuple, live) -> list[bool]:
@@ -115,9 +116,8 @@ def _in_chunks(closed, args, chunk: int) -> list:
     """``jaxpr_as_fun(closed)(*args)``, where under a ``vmap`` of more than ``chunk`` members
     the members run as a ``lax.map`` over chunks of at most ``chunk`` (each a ``vmap``).
 
-    The forward sensitivities' per-step working set is (values) x (batch); at batch 1024 it
-    outgrows the cache and the pass costs about twice what chunks of 128-512 do
-    (benchmarks/RESULTS.md). A ``custom_vmap`` gets to split the batch because the rule
+    The forward sensitivities' per-step working set is (values) x (batch); in a batch of
+    thousands it outgrows the cache, and chunks keep it there (benchmarks/RESULTS.md). A ``custom_vmap`` gets to split the batch because the rule
     runs inside the enclosing ``vmap``; only the innermost is chunked. An output that no batched
     input reaches is returned unbatched."""
     fun = jaxpr_as_fun(closed)
@@ -175,7 +175,7 @@ def forward_sensitive(fun: Callable, max_scalars: int, sensitivity_fun: Callable
     (one bool per leaf of the arguments) are perturbed (default ``fun``, which gives the
     value): the closed loop gives the value by a ``jit``-ed function, outside which the rule
     sees the ``vmap``-s, and differentiates the function it compiles, arranged for the
-    perturbed inputs (``closed_loop.pack_model``).
+    perturbed inputs (``piezojax.gradients.packing.pack_model``).
     """
     sens = fun if sensitivity_fun is None else sensitivity_fun
     plain_for = (lambda live: fun) if jvp_for is None else jvp_for

@@ -1,8 +1,9 @@
-r"""Fit several models to the same record and split, and tabulate how well each does (issue 6).
+r"""Fit several models to the same record and split, and tabulate how well each does.
 
-A comparison is a list of fit configurations (``piezojax.fit_config``, one per model) that read
-the same record, and a held-out window $[t_0, t_1)$ after their fit windows. For each model the
-engine (``piezojax.identify.fit``) fits it on its configuration's window, then the fitted model
+A comparison (``piezojax.config.compare.CompareSpec``) is a list of fit configurations
+(``piezojax.config.fit``, one per model) that read the same record, and a held-out window
+$[t_0, t_1)$ after their fit windows. For each model the engine
+(``piezojax.identify.engine.fit``) fits it on its configuration's window, then the fitted model
 free-runs from the start of that window through the held-out one (the held-out second is a
 continuation of the same simulation, not a restart), and the table collects:
 
@@ -26,13 +27,8 @@ continuation of the same simulation, not a restart), and the table collects:
   test: residuals correlate beyond a block;
 - ``wall_time_s`` of the fit, ``converged``, and the fit's warnings.
 
-``compare_models`` is the Python API; ``load_compare_config`` reads the TOML format of
-``piezojax compare`` (``piezojax.cli_compare``):
-
-``[compare]`` ``configs`` (list of fit-configuration paths, relative to the file), ``labels``
-(optional, one per config; default the config's file stem), ``test_start``, ``test_end`` [s]
-(the held-out window; default: from the latest fit window's end to the end of the record),
-``data`` (optional record path overriding every config's ``[data] file``).
+``compare_models`` is the Python API; ``piezojax.config.compare.load_compare_config`` reads
+the TOML format of ``piezojax compare`` (``piezojax.cli.compare``).
 """
 
 from __future__ import annotations
@@ -43,124 +39,22 @@ import io
 import math
 import pathlib
 import time
-import tomllib
 import warnings
-from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
 
 from piezojax.config.common import ConfigError
-from piezojax.config.fit import FitConfig, load_fit_config
-from piezojax.identify.engine import Record, fit, predict
-
-_COMPARE_KEYS = ("configs", "labels", "test_start", "test_end", "data")
-
-
-@dataclasses.dataclass(frozen=True)
-class ModelEntry:
-    """One model of a comparison: its table label, its fit configuration and where it came from."""
-
-    label: str
-    config: FitConfig
-    path: pathlib.Path | None = None
-
-
-@dataclasses.dataclass(frozen=True)
-class CompareSpec:
-    """A validated comparison: the models, the held-out window [s] and an optional data path."""
-
-    entries: tuple[ModelEntry, ...]
-    test_start: float | None = None
-    test_end: float | None = None
-    data: pathlib.Path | None = None
+from piezojax.config.compare import CompareSpec, ModelEntry
+from piezojax.identify.engine import fit
+from piezojax.identify.records import Record
+from piezojax.identify.simulate import predict
 
 
 def information_criteria(ssr: float, n: int, k: int) -> tuple[float, float]:
     r"""$(\text{AIC}, \text{BIC}) = (n \ln(\text{SSR}/n) + 2k,\; n \ln(\text{SSR}/n) + k \ln n)$."""
     ll = n * math.log(ssr / n)
     return ll + 2 * k, ll + k * math.log(n)
-
-
-def _num(key, x):
-    if isinstance(x, bool) or not isinstance(x, (int, float)) or not math.isfinite(x):
-        raise ConfigError(f"'{key}' must be a finite number, got {x!r}")
-    return float(x)
-
-
-def load_compare_config(paths: Sequence[str | pathlib.Path]) -> CompareSpec:
-    """A comparison from one compare file (a ``[compare]`` table) or from a list of fit
-    configurations (then the held-out window is the default one). Errors name the culprit."""
-    paths = [pathlib.Path(p) for p in paths]
-    if not paths:
-        raise ConfigError("no configuration given")
-    raws = []
-    for p in paths:
-        try:
-            raws.append(tomllib.loads(p.read_text(encoding="utf-8")))
-        except UnicodeDecodeError as err:
-            raise ConfigError(f"{p}: not a UTF-8 text file (byte {err.start} cannot be decoded); "
-                              "a compare or fit configuration is TOML text") from None  # fmt: skip
-        except tomllib.TOMLDecodeError as err:
-            raise ConfigError(f"{p}: not valid TOML: {err}") from None
-    if len(paths) == 1 and "compare" in raws[0]:
-        raw, base = raws[0], paths[0].resolve().parent
-        extra = [k for k in raw if k != "compare"]
-        if extra:
-            raise ConfigError(f"{paths[0]}: unknown section '{extra[0]}' (a compare file has "
-                              "only [compare])")  # fmt: skip
-        c = raw["compare"]
-        if not isinstance(c, dict):
-            raise ConfigError("'compare' must be a table")
-        for k in c:
-            if k not in _COMPARE_KEYS:
-                raise ConfigError(f"unknown key 'compare.{k}'; allowed keys in [compare]: "
-                                  f"{', '.join(_COMPARE_KEYS)}")  # fmt: skip
-        configs = c.get("configs")
-        if (
-            not isinstance(configs, list)
-            or not configs
-            or not all(isinstance(x, str) for x in configs)
-        ):
-            raise ConfigError("'compare.configs' must be a non-empty list of fit-config paths")
-        labels = c.get("labels")
-        if labels is not None and (
-            not isinstance(labels, list)
-            or len(labels) != len(configs)
-            or not all(isinstance(x, str) for x in labels)
-        ):
-            raise ConfigError("'compare.labels' must be a list of strings, one per config")
-        files = [base / x if not pathlib.Path(x).is_absolute() else pathlib.Path(x)
-                 for x in configs]  # fmt: skip
-        t0 = _num("compare.test_start", c["test_start"]) if "test_start" in c else None
-        t1 = _num("compare.test_end", c["test_end"]) if "test_end" in c else None
-        data = None
-        if "data" in c:
-            if not isinstance(c["data"], str):
-                raise ConfigError(f"'compare.data' must be a string, got {c['data']!r}")
-            data = pathlib.Path(c["data"])
-            data = data if data.is_absolute() else base / data
-    else:
-        for p, raw in zip(paths, raws, strict=True):
-            if "compare" in raw:
-                raise ConfigError(f"{p}: a compare file must be given alone")
-        files, labels, t0, t1, data = paths, None, None, None, None
-    entries = []
-    for i, f in enumerate(files):
-        if not f.is_file():
-            raise ConfigError(f"fit configuration not found: {f}")
-        try:
-            cfg = load_fit_config(f)
-        except ConfigError as err:
-            msg = str(err)  # named once: load_fit_config's file errors start with the path
-            raise ConfigError(msg if msg.startswith(f"{f}: ") else f"{f}: {msg}") from None
-        entries.append(ModelEntry(labels[i] if labels else f.stem, cfg, f))
-    names = [e.label for e in entries]
-    if len(set(names)) != len(names):
-        raise ConfigError(f"labels must be unique, got {names}")
-    if t0 is not None and t1 is not None and not t0 < t1:
-        raise ConfigError(f"'compare.test_start' ({t0}) must be < 'compare.test_end' ({t1})")
-    return CompareSpec(tuple(entries), t0, t1, data)
 
 
 def _nrmse(e, y) -> float:
@@ -328,7 +222,8 @@ def summary_json(result: dict[str, Any]) -> dict[str, Any]:
 
 def save_comparison(result: dict[str, Any], out: pathlib.Path, extra: dict | None = None) -> list:
     """Write ``compare.json`` (``summary_json`` plus ``extra``), ``compare.csv``, ``compare.md``
-    and ``loops.png`` (``compare_plots``) into the existing directory ``out``, each atomically."""
+    and ``loops.png`` (``piezojax.plots.compare``) into the existing directory ``out``, each
+    atomically."""
     from piezojax.io import write_json, write_text
     from piezojax.plots import compare as compare_plots
 
@@ -346,7 +241,6 @@ def save_comparison(result: dict[str, Any], out: pathlib.Path, extra: dict | Non
 
 
 __all__ = [
-    "CompareSpec", "ModelEntry", "TABLE_COLUMNS", "compare_models", "fit_one",
-    "information_criteria", "load_compare_config", "save_comparison", "smoothed_rms",
-    "summary_json", "table_markdown",
+    "TABLE_COLUMNS", "compare_models", "fit_one", "information_criteria", "save_comparison",
+    "smoothed_rms", "summary_json", "table_markdown",
 ]  # fmt: skip

@@ -1,10 +1,12 @@
-r"""Hysteresis models beyond classical Bouc-Wen for the free-motion piezo actuator (issue 6).
+r"""Hysteresis models beyond classical Bouc-Wen for the free-motion piezo actuator.
 
-Every model here is a :class:`~piezojax.identify.Model` for the generic output-error engine, with
-the measured displacement $y = \rho + \rho_{\rm off}$ [µm] as output and the voltage $u$ [V] as
-input (linear between samples), and is registered in ``piezojax.id_models.MODELS`` so that
-``[model] name = ...`` in a fit configuration selects it. Units: µm, V, s. The Bouc-Wen models
-share the *loop form* of ``id_models.DISPLACEMENT`` (read its docstring first): $\alpha_1 = 1$
+Every model here is a :class:`~piezojax.identify.model.Model` for the generic output-error
+engine, with the measured displacement $y = \rho + \rho_{\rm off}$ [µm] as output and the voltage
+$u$ [V] as input (linear between samples), and is registered in
+``piezojax.identify.models.MODELS`` so that ``[model] name = ...`` in a fit configuration
+selects it. Units: µm, V, s. The laws are those of ``piezojax.models.hysteresis``; the pieces
+shared with ``models.DISPLACEMENT`` are in ``loop_form``. The Bouc-Wen models share the *loop
+form* of ``piezojax.identify.models.DISPLACEMENT`` (read its docstring first): $\alpha_1 = 1$
 fixed (the scale of the actuator equation), unit coefficient of $h$ (so $h$ is in µm), and the
 state $q = A u - h$ with $k = d_p - A$, $a$, $g$, $B$, which stays regular where the record
 puts the classical model ($B|u| \ll 1$, the quadratic-hysteresis limit $A \to \infty$).
@@ -20,8 +22,8 @@ puts the classical model ($B|u| \ll 1$, the quadratic-hysteresis limit $A \to \i
   $a = B_n |A|^{n-1} A\,U^{n-1}$, $g = \Gamma_n |A|^n U^{n-1}$ [µm/V²], $B = a/A$ [1/V]
   ($A^n U^{n-1}$ both, for the physical $A > 0$); at $n = 1$ this
   is ``displacement`` exactly. With $h$'s unit fixed by the output equation, $n$ adds no gauge.
-  $|s|^{n-1}$ is ``bouc_wen.abs_power_m1`` (double where): value and gradient with respect to
-  $n$ stay finite at $s = 0$ ($h = 0$).
+  $|s|^{n-1}$ is ``piezojax.models.hysteresis.abs_power_m1`` (double where): value and gradient
+  with respect to $n$ stay finite at $s = 0$ ($h = 0$).
 - ``displacement_asym``: the classical loop plus a quadratic input term,
   $\alpha_2 \rho' + \alpha_1 \rho = k u + k_2 u^2 + q$ ($k_2$ [µm/V²]): the polynomial input
   function that the asymmetric Bouc-Wen models of piezoelectric stacks add (Zhu & Wang, Sens.
@@ -43,12 +45,13 @@ puts the classical model ($B|u| \ll 1$, the quadratic-hysteresis limit $A \to \i
   which tends to the exact play operator as $\epsilon \to 0$: once an operator moves, it lags
   the exact one by about $\epsilon \ln(1 + \Delta u/\epsilon)$ ($\Delta u$ the input's travel
   since it started moving; $\approx 3$ V at 0.5 V and 150 V), a threshold shift that the fitted
-  weights partly absorb (``play_operator`` is the exact discrete recursion; the tests check the
-  convergence). A larger $\epsilon$ (a few V) is a different, soft-cornered operator whose
-  branches are smooth between the grid's thresholds; ``configs/fit_piezo_pi.toml`` takes
-  $\epsilon = 3$ V, chosen by training error (README result 5). The weights carry no gauge (the
-  thresholds are fixed). Initial play states: the exact play recursion of the input history
-  rest ($u = 0$, $z = 0$) $\to u_{\rm turn} \to u_{\rm start}$ (two monotone legs), with
+  weights partly absorb (``piezojax.models.hysteresis.play_operator`` is the exact discrete
+  recursion; the tests check the convergence). A larger $\epsilon$ (a few V) is a different,
+  soft-cornered operator whose branches are smooth between the grid's thresholds;
+  ``configs/fit_piezo_pi.toml`` takes $\epsilon = 3$ V, chosen by training error
+  (docs/identification.md, result 5). The weights carry no gauge (the thresholds are fixed).
+  Initial play states: the exact play recursion of the input history rest ($u = 0$, $z = 0$)
+  $\to u_{\rm turn} \to u_{\rm start}$ (two monotone legs), with
   ``u_turn``, ``u_start`` fixed parameters read off the record: for the piezo record's window
   from $t = 3.5$ s, the step to $-87.1$ V and the rise to $118.2$ V. Default 0, 0: rest.
 - ``sparse_regression``: the model that sparse regression found on this record (Chandra et al.,
@@ -65,13 +68,23 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping
 
-import jax
 import jax.numpy as jnp
-import numpy as np
 
-from piezojax.identify.engine import Model, ParamSpec
-from piezojax.identify.models import DISPLACEMENT_IO, DISPLACEMENT_SPECS, LOOP_FORM_STATES
-from piezojax.models.bouc_wen import abs_power_m1
+from piezojax.identify.loop_form import (
+    DISPLACEMENT_IO,
+    DISPLACEMENT_SPECS,
+    LOOP_FORM_STATES,
+    displacement_physical,
+    lag,
+    scalar,
+)
+from piezojax.identify.model import Model, ParamSpec
+from piezojax.models.hysteresis import (
+    generalized_loop_form_rate,
+    loop_form_rate,
+    play_initial_state,
+    play_rate,
+)
 
 inf = math.inf
 
@@ -87,30 +100,15 @@ def _displacement_model(**fields) -> Model:
     return Model(**DISPLACEMENT_IO, **fields)
 
 
-def _scalar(x) -> float:
-    return float(x[0]) if isinstance(x, (list, tuple)) else float(x)
-
-
-def _lag(p, rho, drive):
-    return (drive - p["alpha1"] * rho) / p["alpha2"]
-
-
 def _classical_q_rate(p, q, u, du):
-    ad = jnp.abs(du)
-    return p["a"] * ad * u - p["B"] * ad * q + p["g"] * du * jnp.abs(u - (p["B"] / p["a"]) * q)
+    return loop_form_rate(q, u, du, p["a"], p["g"], p["B"])
 
 
-# Specs shared with ``id_models.DISPLACEMENT`` (generic orders of magnitude: 20 µm over 150 V).
+# Specs shared with ``models.DISPLACEMENT`` (generic orders of magnitude: 20 µm over 150 V).
 _BW_SPECS = DISPLACEMENT_SPECS
 _BW_NAMES = tuple(s.name for s in _BW_SPECS)
 _BW_GAUGE = ("alpha1 = 1 and unit coefficient of h (h in um), loop form q = A u - h: k = d_p - A, "
              "a = A B, g = |A| Gamma, B (as model 'displacement')")  # fmt: skip
-
-
-def _classical_physical(p: Mapping[str, float], u0: float = 0.0) -> dict[str, float]:
-    from piezojax.identify.models import displacement_physical
-
-    return displacement_physical(p, u0=u0)
 
 
 # --------------------------------------------------------------------------------------------
@@ -120,10 +118,8 @@ def _classical_physical(p: Mapping[str, float], u0: float = 0.0) -> dict[str, fl
 def _gbw_field(p, x, w):
     rho, q = x
     u, du = w
-    s = (u - (p["B"] / p["a"]) * q) / U_REF
-    pw = abs_power_m1(s, p["n"])
-    q_rate = U_REF * (p["a"] * jnp.abs(du) * (s * pw) + p["g"] * du * (jnp.abs(s) * pw))
-    return (_lag(p, rho, p["k"] * u + q), q_rate)
+    q_rate = generalized_loop_form_rate(q, u, du, p["a"], p["g"], p["B"], p["n"], U_REF)
+    return (lag(p, rho, p["k"] * u + q), q_rate)
 
 
 def gbw_physical(p: Mapping[str, float], u0: float = 0.0) -> dict[str, float]:
@@ -143,7 +139,7 @@ def gbw_physical(p: Mapping[str, float], u0: float = 0.0) -> dict[str, float]:
         g_scale = b_scale = math.inf
     return dict(alpha1=float(p["alpha1"]), alpha2=float(p["alpha2"]), d_p=float(p["k"]) + A,
                 A=A, B=a / b_scale, Gamma=float(p["g"]) / g_scale, n=n,
-                h0=A * u0 - _scalar(p["q0"]) if u0 else -_scalar(p["q0"]))  # fmt: skip
+                h0=A * u0 - scalar(p["q0"]) if u0 else -scalar(p["q0"]))  # fmt: skip
 
 
 DISPLACEMENT_GBW = _displacement_model(
@@ -166,12 +162,12 @@ def _asym_field(p, x, w):
     rho, q = x
     u, du = w
     drive = p["k"] * u + p["k2"] * u * u + q
-    return (_lag(p, rho, drive), _classical_q_rate(p, q, u, du))
+    return (lag(p, rho, drive), _classical_q_rate(p, q, u, du))
 
 
 def asym_physical(p: Mapping[str, float], u0: float = 0.0) -> dict[str, float]:
     """The classical parameters of a ``displacement_asym`` fit and its ``k2`` [µm/V²]."""
-    return dict(_classical_physical(p, u0), k2=float(p["k2"]))
+    return dict(displacement_physical(p, u0), k2=float(p["k2"]))
 
 
 DISPLACEMENT_ASYM = _displacement_model(
@@ -192,13 +188,13 @@ DISPLACEMENT_ASYM = _displacement_model(
 def _creep_field(p, x, w):
     rho, q, c = x
     u, du = w
-    return (_lag(p, rho, p["k"] * u + q), _classical_q_rate(p, q, u, du),
+    return (lag(p, rho, p["k"] * u + q), _classical_q_rate(p, q, u, du),
             (p["kc"] * u - c) / p["tau_c"])  # fmt: skip
 
 
 def creep_physical(p: Mapping[str, float], u0: float = 0.0) -> dict[str, float]:
     """The classical parameters of a ``displacement_creep`` fit and the creep element's."""
-    return dict(_classical_physical(p, u0), kc=float(p["kc"]), tau_c=float(p["tau_c"]))
+    return dict(displacement_physical(p, u0), kc=float(p["kc"]), tau_c=float(p["tau_c"]))
 
 
 DISPLACEMENT_CREEP = _displacement_model(
@@ -228,13 +224,13 @@ DISPLACEMENT_CREEP = _displacement_model(
 def _two_pole_field(p, x, w):
     rho, rho1, q = x
     u, du = w
-    return ((rho1 - rho) / p["tau2"], _lag(p, rho1, p["k"] * u + q),
+    return ((rho1 - rho) / p["tau2"], lag(p, rho1, p["k"] * u + q),
             _classical_q_rate(p, q, u, du))  # fmt: skip
 
 
 def two_pole_physical(p: Mapping[str, float], u0: float = 0.0) -> dict[str, float]:
     """The classical parameters of a ``displacement_2pole`` fit and the second time constant."""
-    return dict(_classical_physical(p, u0), tau2=float(p["tau2"]))
+    return dict(displacement_physical(p, u0), tau2=float(p["tau2"]))
 
 
 DISPLACEMENT_2POLE = _displacement_model(
@@ -260,31 +256,6 @@ DISPLACEMENT_2POLE = _displacement_model(
 # Prandtl-Ishlinskii
 
 
-def play_operator(u: np.ndarray, r: float, z0: float = 0.0) -> np.ndarray:
-    r"""The exact play (backlash) operator on samples: $z_k = \min(u_k + r, \max(u_k - r,
-    z_{k-1}))$, $z_{-1} = z_0$ (NumPy; exact for an input monotone between samples)."""
-    z = np.empty(len(u))
-    prev = float(z0)
-    for k, uk in enumerate(np.asarray(u, dtype=float)):
-        prev = min(uk + r, max(uk - r, prev))
-        z[k] = prev
-    return z
-
-
-def play_rate(z, u, du, r, eps):
-    r"""The smoothed play operator's rate $z' = \max(u', 0) S((u - z - r)/\epsilon) +
-    \min(u', 0) S((z - u - r)/\epsilon)$, $S$ the logistic function (all in V, V/s)."""
-    up = jax.nn.sigmoid((u - z - r) / eps)
-    down = jax.nn.sigmoid((z - u - r) / eps)
-    return jnp.maximum(du, 0.0) * up + jnp.minimum(du, 0.0) * down
-
-
-def play_initial_state(r, u_turn, u_start):
-    """Exact play state after the history rest (z = 0 at u = 0) -> u_turn -> u_start."""
-    z1 = jnp.clip(0.0, u_turn - r, u_turn + r)
-    return jnp.clip(z1, u_start - r, u_start + r)
-
-
 def prandtl_ishlinskii_model(n_operators: int = PI_OPERATORS, name: str | None = None) -> Model:
     """A Prandtl-Ishlinskii model with ``n_operators`` (module docstring; operator 0 is the
     linear term $w_0 u$, the others are smoothed play operators $z_1 \\ldots z_{N-1}$)."""
@@ -304,7 +275,7 @@ def prandtl_ishlinskii_model(n_operators: int = PI_OPERATORS, name: str | None =
         rates = tuple(
             play_rate(z, u, du, r, p["eps"]) for z, r in zip(zs, thresholds(p), strict=True)
         )
-        return (_lag(p, rho, drive), *rates)
+        return (lag(p, rho, drive), *rates)
 
     def initial(p):
         zs = tuple(play_initial_state(r, p["u_turn"], p["u_start"]) for r in thresholds(p))
@@ -385,7 +356,7 @@ SPARSE_REGRESSION = _displacement_model(
     "the sensor offset)",
 )
 
-#: The models of this module, by name (merged into ``id_models.MODELS``).
+#: The models of this module, by name (merged into ``models.MODELS``).
 HYSTERESIS_MODELS: dict[str, Model] = {
     m.name: m
     for m in (
@@ -401,6 +372,6 @@ HYSTERESIS_MODELS: dict[str, Model] = {
 __all__ = [
     "DISPLACEMENT_2POLE", "DISPLACEMENT_ASYM", "DISPLACEMENT_CREEP", "DISPLACEMENT_GBW",
     "HYSTERESIS_MODELS", "PI_OPERATORS", "PRANDTL_ISHLINSKII", "SPARSE_REGRESSION", "U_REF",
-    "asym_physical", "creep_physical", "gbw_physical", "play_initial_state", "play_operator",
-    "play_rate", "prandtl_ishlinskii_model", "two_pole_physical",
+    "asym_physical", "creep_physical", "gbw_physical", "prandtl_ishlinskii_model",
+    "two_pole_physical",
 ]  # fmt: skip

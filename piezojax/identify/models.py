@@ -1,8 +1,8 @@
 r"""The three models that ``piezojax.identify`` fits: ``force``, ``displacement``, ``oscillator``.
 
-Each is a :class:`~piezojax.identify.Model`: a vector field $x' = F_\theta(x, u, u')$, an output
-map, an initial state built from parameters, a parameter spec (defaults: initial guesses and
-bounds), how the input is sampled between samples, and the gauge that makes the parameters
+Each is a :class:`~piezojax.identify.model.Model`: a vector field $x' = F_\theta(x, u, u')$, an
+output map, an initial state built from parameters, a parameter spec (defaults: initial guesses
+and bounds), how the input is sampled between samples, and the gauge that makes the parameters
 unique. The engine knows none of this; adding a model is writing one more such instance.
 
 Gauges (SPEC §7). A Bouc-Wen state can be rescaled, $h \to c\,h$, together with $A \to cA$ and
@@ -37,10 +37,12 @@ below is written in a form where that freedom (and every other one) is already r
   stays regular where the data put it: on the measured actuator $B |u|$ is small over the
   loop, and in $(d_p, A, B, \Gamma)$ the least-squares valley runs to $A, d_p \to \infty$,
   $B, \Gamma \to 0$ with $d_p - A$, $AB$, $A\Gamma$ held — a point at infinity there, the
-  finite point $B = 0$ here (the quadratic-hysteresis limit $q' = a|u'|u + g u'|u|$). The measured output is $\rho + \rho_{\rm off}$ (sensor offset). The
-  initial state is $(\rho_0, q_0)$, $q_0 = A u(0) - h(0)$: either $q_0 = 0$ after a
-  zero-voltage lead-in (the offset absorbs $-h(0)$; fixed by default), or both fitted when the
-  record starts mid-loop.
+  finite point $B = 0$ here (the quadratic-hysteresis limit $q' = a|u'|u + g u'|u|$). The
+  measured output is $\rho + \rho_{\rm off}$ (sensor offset). The initial state is
+  $(\rho_0, q_0)$, $q_0 = A u(0) - h(0)$: either $q_0 = 0$ after a zero-voltage lead-in (the
+  offset absorbs $-h(0)$; fixed by default), or both fitted when the record starts mid-loop. The
+  law is ``piezojax.models.hysteresis.loop_form_rate``; the specs, states and physical maps are
+  shared with ``hysteresis`` through ``loop_form``.
 - ``oscillator`` (the Noël–Schoukens benchmark): $m y'' + c y' + k y + z = u$,
   $z' = A y' - B |y'| z - \Gamma y' |z|$; unit coefficient of $z$ ($z$ in N), so
   $m, c, k, A, B, \Gamma$ are all identifiable (the benchmark's $\beta, \gamma, \delta$ are
@@ -52,12 +54,19 @@ Units follow SPEC (force model mN, V, s; displacement µm, V, s) and SI for the 
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
 
-import jax.numpy as jnp
-
-from piezojax.identify.engine import Model, ParamSpec
+from piezojax.identify.hysteresis import HYSTERESIS_MODELS
+from piezojax.identify.loop_form import (
+    DISPLACEMENT_IO,
+    DISPLACEMENT_SPECS,
+    LOOP_FORM_STATES,
+    displacement_from_physical,
+    displacement_physical,
+    lag,
+)
+from piezojax.identify.model import Model, ParamSpec
 from piezojax.models.bouc_wen import bouc_wen_rate
+from piezojax.models.hysteresis import loop_form_rate
 
 inf = math.inf
 
@@ -132,7 +141,7 @@ def force_physical(
 
 def force_combinations(c) -> dict[str, float]:
     """The ``force`` model's parameters from the force coefficients ``c``
-    (:class:`~piezojax.params.ForceCoefficients`): what a fit should recover. ``Gammahat`` is
+    (:class:`~piezojax.models.params.ForceCoefficients`): what a fit should recover. ``Gammahat`` is
     Gamma itself (module docstring); ``h0`` of the model is $a_5 h(0)$."""
     return dict(
         a1=float(c.a1), a2=float(c.a2), a3=float(c.a3), Ahat=float(c.a5 * c.A), B=float(c.B),
@@ -143,57 +152,8 @@ def force_combinations(c) -> dict[str, float]:
 def _displacement_field(p, x, w):
     rho, q = x
     u, du = w
-    ad = jnp.abs(du)
-    q_rate = p["a"] * ad * u - p["B"] * ad * q + p["g"] * du * jnp.abs(u - (p["B"] / p["a"]) * q)
-    return ((p["k"] * u + q - p["alpha1"] * rho) / p["alpha2"], q_rate)
+    return (lag(p, rho, p["k"] * u + q), loop_form_rate(q, u, du, p["a"], p["g"], p["B"]))
 
-
-def displacement_physical(p: Mapping[str, float], u0: float = 0.0) -> dict[str, float]:
-    r"""The classical parameters of a ``displacement`` fit: $A = a/B$, $d_p = k + A$,
-    $\Gamma = g/|A|$, $h(0) = A u_0 - q_0$ with $u_0$ the record's first input sample. At $B = 0$
-    (the quadratic-hysteresis limit) $A$ and $d_p$ are infinite."""
-    B = float(p["B"])
-    A = float(p["a"]) / B if B != 0 else math.copysign(math.inf, float(p["a"]))
-    q0 = p["q0"][0] if isinstance(p["q0"], (list, tuple)) else p["q0"]
-    return dict(alpha1=float(p["alpha1"]), alpha2=float(p["alpha2"]), d_p=float(p["k"]) + A,
-                A=A, B=B, Gamma=float(p["g"]) / abs(A) if math.isfinite(A) else 0.0,
-                h0=A * u0 - float(q0) if u0 else -float(q0))  # fmt: skip
-
-
-def displacement_from_physical(
-    *, alpha1=1.0, alpha2, d_p, A, B, Gamma, offset=0.0, rho0=0.0, h0=0.0
-) -> dict[str, float]:
-    """The ``displacement`` model's parameters from classical ones (inverse of
-    ``displacement_physical``; the record is assumed to start at u = 0)."""
-    return dict(alpha1=alpha1, alpha2=alpha2, k=d_p - A, a=A * B, g=abs(A) * Gamma, B=B,
-                offset=offset, rho0=rho0, q0=-h0)  # fmt: skip
-
-
-#: The ``displacement`` model's default specs: generic orders of magnitude (20 µm over 150 V);
-#: shared by the Bouc-Wen variants of ``hysteresis_models``.
-DISPLACEMENT_SPECS = (
-    ParamSpec("alpha1", 1.0, 0.0, inf, fixed=True),
-    ParamSpec("alpha2", 1e-3, 1e-6, 1.0),
-    ParamSpec("k", 0.1, -inf, inf, scale=0.1),
-    ParamSpec("a", 1e-4, 0.0, inf),
-    ParamSpec("g", 0.0, -inf, inf, scale=1e-4),
-    ParamSpec("B", 1e-3, -inf, inf, scale=1e-3),
-    ParamSpec("offset", 0.0, -inf, inf, scale=1.0),
-    ParamSpec("rho0", 0.0, -inf, inf, fixed=True, scale=1.0),
-    ParamSpec("q0", 0.0, -inf, inf, fixed=True, scale=1.0),
-)
-
-#: The ``Model`` fields of every voltage [V] to displacement [µm] model (the measured actuator's
-#: record, the input linear between samples), and the states of the loop-form Bouc-Wen ones:
-#: (ρ, q) from (ρ0, q0), output ρ + offset. Shared with ``hysteresis_models``.
-DISPLACEMENT_IO = dict(input_name="voltage", output_name="displacement", input_unit="V",
-                       output_unit="um", input_sampling="linear")  # fmt: skip
-LOOP_FORM_STATES = dict(
-    initial_names=("rho0", "q0"),
-    state_names=("rho", "q"),
-    initial_state=lambda p: (p["rho0"], p["q0"]),
-    output=lambda p, x: x[0] + p["offset"],
-)
 
 DISPLACEMENT = Model(
     name="displacement",
@@ -246,12 +206,9 @@ OSCILLATOR = Model(
     gauge="unit coefficient of z in the force balance (z in N): m, c, k, A, B, Gamma all unique",
 )
 
-#: The models by name (what ``[model] name`` in a fit config selects).
+#: The models by name (what ``[model] name`` in a fit config selects): the three above, then
+#: the models beyond classical Bouc-Wen of ``hysteresis``.
 MODELS: dict[str, Model] = {m.name: m for m in (FORCE, DISPLACEMENT, OSCILLATOR)}
-
-# The models beyond classical Bouc-Wen (issue 6); imported here so that MODELS lists them.
-from piezojax.identify.hysteresis import HYSTERESIS_MODELS  # noqa: E402
-
 MODELS.update(HYSTERESIS_MODELS)
 
 

@@ -1,6 +1,7 @@
-r"""Measured records from CSV files, validated for identification (SPEC §7).
+r"""The input/output records that identification fits (:class:`Record`), and reading them from
+CSV files, validated (SPEC §7).
 
-A record is a time column, an input column and (for fitting) an output column, named in the
+A measured record is a time column, an input column and (for fitting) an output column, named in the
 file's header line (UTF-8, with or without a byte-order mark, any line ends). Rejected, with the
 file named: a file that is not UTF-8 CSV text, and two columns of the same name; with the file
 line and column named: a missing column, a value that is not a finite number, a time base that
@@ -15,13 +16,38 @@ the median step.
 from __future__ import annotations
 
 import csv
+import dataclasses
 import math
 import os
 import pathlib
 
 import numpy as np
 
-from piezojax.identify.engine import FitError, Record
+from piezojax.identify.model import FitError
+
+inf = math.inf
+
+
+@dataclasses.dataclass(frozen=True)
+class Record:
+    """One input/output record on a uniform time base: ``t`` [s], input ``u``, output ``y``
+    (``None`` for prediction only); 1-D NumPy arrays of equal length."""
+
+    t: np.ndarray
+    u: np.ndarray
+    y: np.ndarray | None = None
+    name: str = "record"
+
+    @property
+    def dt(self) -> float:
+        return float(np.median(np.diff(self.t)))
+
+    def window(self, t_start: float = -inf, t_end: float = inf) -> Record:
+        """The samples with ``t_start <= t < t_end``."""
+        keep = (self.t >= t_start) & (self.t < t_end)
+        y = None if self.y is None else self.y[keep]
+        return Record(self.t[keep], self.u[keep], y, self.name)
+
 
 #: Largest accepted relative departure of a time step from the median step (SPEC §7).
 MAX_JITTER = 1e-3
@@ -185,5 +211,5 @@ def load_record(
     return rec
 
 
-__all__ = ["MAX_JITTER", "MIN_SAMPLES", "UNITS", "check_time_base", "load_record",
+__all__ = ["MAX_JITTER", "MIN_SAMPLES", "UNITS", "Record", "check_time_base", "load_record",
            "read_columns", "unit_factor"]  # fmt: skip

@@ -5,7 +5,7 @@ $\mathrm{ff} = a_1 f - a_3 u + a_4 \hat h' + a_5 \hat h + f^{d\prime}(t)$, in wh
 measured force (erratum 5), $\hat h'$ not $\hat h$ (erratum 3), and $f^{d\prime}$ is fed forward
 (erratum 4). Which signal stands for "u", $h$, $h'$ and $\delta$ is the closed loop's business
 (estimates or true values, the voltage or the published model's mis-wired $h'$): see
-``closed_loop``.
+``piezojax.sim.loop``.
 
 - ``blf`` (Theorem 3, output feedback):
   $v = \frac{1}{a_2}[-\sigma_1((l^2 - e^2) k_1 e) - \sigma_2(k_2 e/(l^2 - e^2)) + \mathrm{ff}

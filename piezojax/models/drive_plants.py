@@ -1,26 +1,27 @@
-r"""Closed-loop plants whose actuator is one of the richer fitted models (issue 6): plants with
-internal states, carried by ``closed_loop`` after its seven.
+r"""Closed-loop plants whose actuator is one of the richer fitted models: plants with internal
+states, carried by the closed loop (``piezojax.sim.loop``) after its seven.
 
-Every free-motion actuator model of ``hysteresis_models`` is $\tau \rho' + \alpha_1 \rho = Y$ for
-some drive $Y$ [µm] (a function of internal states and u). In contact with the object (SPEC §1:
-$\tau \rho' + \alpha_1 \rho = Y - pF$, $c_{ob}\rho' + k_{ob}\rho = F$) the force obeys
-$f' = -a_1 f + a_4 Y' + a_5 Y + \delta$, $a_4 = c_{ob}/e_2$, $a_5 = k_{ob}/e_2$,
-$e_2 = \tau + p c_{ob}$. Writing $Y = d_p u - h$ for a reference gain $d_p$ makes this the loop's
+Every free-motion actuator model of ``piezojax.identify.hysteresis`` is
+$\tau \rho' + \alpha_1 \rho = Y$ for some drive $Y$ [µm] (a function of internal states and u).
+In contact with the object (SPEC §1: $\tau \rho' + \alpha_1 \rho = Y - pF$,
+$c_{ob}\rho' + k_{ob}\rho = F$) the force obeys $f' = -a_1 f + a_4 Y' + a_5 Y + \delta$,
+$a_4 = c_{ob}/e_2$, $a_5 = k_{ob}/e_2$, $e_2 = \tau + p c_{ob}$ (``params.contact_coefficients``).
+Writing $Y = d_p u - h$ for a reference gain $d_p$ makes this the loop's
 force equation exactly ($f' = -a_1 f + a_2 v + a_3 u - a_4 h' - a_5 h + \delta$, $a_2 = d_p a_4$,
-$a_3 = d_p a_5$) with $h' = d_p v - Y'$: ``closed_loop`` keeps its state $(f, h, u, \ldots)$,
+$a_3 = d_p a_5$) with $h' = d_p v - Y'$: the loop keeps its state $(f, h, u, \ldots)$,
 integrates the internal states $x$ in the same Runge–Kutta steps, and asks the plant for
 $(h', x')$ (``rates``). $h(0)$ is the scenario's ``h0`` (an offset of $h$ against $d_p u - Y$);
 $x(0)$ = ``x0`` (default 0: a virgin actuator at u = 0).
 
 - ``PIPlantParams``: Prandtl–Ishlinskii, $Y = w_0 u + \sum_i w_i z_i$, plays $z_i$ of threshold
-  $r_i$ [V] smoothed by $\epsilon$ [V]:
+  $r_i$ [V] smoothed by $\epsilon$ [V] (``hysteresis.play_rate``):
   $z_i' = \max(u', 0)\,S((u - z_i - r_i)/\epsilon) + \min(u', 0)\,S((z_i - u - r_i)/\epsilon)$;
   $d_p = w_0 + \sum_i w_i$ (the static gain).
-- ``CreepPlantParams``: Bouc-Wen in the loop form of ``id_models.DISPLACEMENT``
-  ($q' = a|u'|u - B|u'|q + g u' |u - (B/a) q|$) with a creep element in series,
-  $c' = (k_c u - c)/\tau_c$: $Y = k u + q + c$, $d_p = k + a/B$ (the classical $d_p = k + A$,
-  so that at $k_c = 0$ the loop's $h$ is the classical $A u - q$ and the plant is the classical
-  one in both loop modes, tested; needs $B \ne 0$).
+- ``CreepPlantParams``: Bouc-Wen in the loop form (``hysteresis.loop_form_rate``, the law of
+  ``piezojax.identify.models.DISPLACEMENT``: $q' = a|u'|u - B|u'|q + g u' |u - (B/a) q|$) with
+  a creep element in series, $c' = (k_c u - c)/\tau_c$: $Y = k u + q + c$, $d_p = k + a/B$
+  (the classical $d_p = k + A$, so that at $k_c = 0$ the loop's $h$ is the classical $A u - q$
+  and the plant is the classical one in both loop modes, tested; needs $B \ne 0$).
 - ``TwoPolePlantParams``: the same Bouc-Wen drive behind two real poles, $\alpha_2 \rho_1' +
   \rho_1 = k u + q$ then $\tau_2 \rho' + \alpha_1 \rho = \rho_1 - pF$: $Y = \rho_1$, $\tau = \tau_2$,
   $d_p = k + a/B$ (the object's force acts on the output pole).
@@ -32,18 +33,12 @@ Units: µm, V, s, mN (SPEC).
 
 from __future__ import annotations
 
-import jax
 import jax.numpy as jnp
 from jax import Array
 
 from piezojax._pytree import pytree_dataclass, static_field
-
-
-def play_rates(z: Array, u: Array, v: Array, r: Array, eps: Array) -> Array:
-    r"""$z_i'$ of the smoothed plays (module docstring), vectorised over $i$."""
-    up = jax.nn.sigmoid((u - z - r) / eps)
-    down = jax.nn.sigmoid((z - u - r) / eps)
-    return jnp.maximum(v, 0.0) * up + jnp.minimum(v, 0.0) * down
+from piezojax.models.hysteresis import loop_form_rate, play_rate
+from piezojax.models.params import contact_coefficients
 
 
 @pytree_dataclass
@@ -74,7 +69,7 @@ class PIPlantCoefficients:
 
     def rates(self, z: Array, u: Array, v: Array) -> tuple[Array, Array]:
         """$(h', z')$ at plays $z$, voltage $u$ [V] and rate $v$ [V/s]."""
-        dz = play_rates(z, u, v, self.thresholds, self.eps)
+        dz = play_rate(z, u, v, self.thresholds, self.eps)
         dY = self.w0 * v + jnp.sum(self.weights * dz, axis=-1)
         return self.d_p * v - dY, dz
 
@@ -115,27 +110,10 @@ class PIPlantParams:
 
     def force_coefficients(self) -> PIPlantCoefficients:
         """$a_1 \\ldots a_5$ (SPEC §1 with $d_p$ the static gain) and the plays."""
-        e2 = self.alpha2 + self.p * self.c_ob
-        e1 = self.alpha1 + self.p * self.k_ob
         d_p = self.d_p
-        return PIPlantCoefficients(
-            a1=e1 / e2, a2=d_p * self.c_ob / e2, a3=d_p * self.k_ob / e2, a4=self.c_ob / e2,
-            a5=self.k_ob / e2, d_p=d_p, w0=self.w0, weights=self.weights,
-            thresholds=self.thresholds, eps=self.eps, z0=self.z0,
-        )  # fmt: skip
-
-
-def _contact(alpha1, tau, p, c_ob, k_ob, d_p) -> dict:
-    """$a_1 \\ldots a_5$ of the contact force equation for actuator time constant ``tau``."""
-    e2 = tau + p * c_ob
-    e1 = alpha1 + p * k_ob
-    return dict(a1=e1 / e2, a2=d_p * c_ob / e2, a3=d_p * k_ob / e2, a4=c_ob / e2, a5=k_ob / e2)
-
-
-def _q_rate(a, g, B, q, u, v):
-    """The classical Bouc-Wen law in the loop form $q = A u - h$ (``id_models.DISPLACEMENT``)."""
-    av = jnp.abs(v)
-    return a * av * u - B * av * q + g * v * jnp.abs(u - (B / a) * q)
+        c = contact_coefficients(self.alpha1, self.alpha2, self.p, self.c_ob, self.k_ob, d_p)
+        return PIPlantCoefficients(**c, d_p=d_p, w0=self.w0, weights=self.weights,
+                                   thresholds=self.thresholds, eps=self.eps, z0=self.z0)  # fmt: skip
 
 
 @pytree_dataclass
@@ -169,7 +147,7 @@ class BWDriveCoefficients:
     def rates(self, x: Array, u: Array, v: Array) -> tuple[Array, Array]:
         """$(h', x')$ at internal states $x$, voltage $u$ [V] and rate $v$ [V/s]."""
         q, s = x[..., 0], x[..., 1]
-        dq = _q_rate(self.a, self.g, self.B, q, u, v)
+        dq = loop_form_rate(q, u, v, self.a, self.g, self.B)
         if self.kind == "creep":
             ds = (self.kc * u - s) / self.tau_c
             dY = self.k * v + dq + ds
@@ -183,7 +161,7 @@ def _bw_drive_coefficients(P, tau_out, kc, tau_c, kind) -> BWDriveCoefficients:
     """The coefficients of a Bouc-Wen drive plant: contact equation with the output pole
     ``tau_out``, $d_p = k + a/B$ (the classical $d_p = k + A$: $h = A u - q$ as there)."""
     d_p = P.k + P.a / P.B
-    c = _contact(P.alpha1, tau_out, P.p, P.c_ob, P.k_ob, d_p)
+    c = contact_coefficients(P.alpha1, tau_out, P.p, P.c_ob, P.k_ob, d_p)
     return BWDriveCoefficients(**c, d_p=d_p, k=P.k, a=P.a, g=P.g, B=P.B, kc=kc, tau_c=tau_c,
                                tau1=P.alpha2, x0=P.x0, kind=kind)  # fmt: skip
 

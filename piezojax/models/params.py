@@ -66,7 +66,7 @@ class ForceCoefficients:
 
 @pytree_dataclass
 class GeneralizedPlantParams:
-    r"""A plant beyond the classical law (issue 6): the nine parameters of ``PlantParams`` plus
+    r"""A plant beyond the classical law: the nine parameters of ``PlantParams`` plus
     the Bouc-Wen exponent ``n`` [-] and the quadratic (asymmetric) input term ``d2`` [µm/V²]:
 
     $\alpha_2 \rho' + \alpha_1 \rho = d_p u + d_2 u^2 - h - p F$,
@@ -134,29 +134,32 @@ class GeneralizedForceCoefficients:
     d2: Array
 
 
-def force_coefficients(P: PlantParams) -> ForceCoefficients:
-    r"""$a_1 \ldots a_5$ from the physical parameters (SPEC §1; the letter's $a_2 = f_2^2/e_2$,
-    $a_3 = f_1^2/e_2$ are typos, erratum 2).
+def contact_coefficients(alpha1, tau, p, c_ob, k_ob, d_p) -> dict[str, Array]:
+    r"""$a_1 \ldots a_5$ of the force equation in contact (SPEC §1; the letter's
+    $a_2 = f_2^2/e_2$, $a_3 = f_1^2/e_2$ are typos, erratum 2), for the actuator
+    $\tau \rho' + \alpha_1 \rho = d_p u - h - p F$ against the object
+    $c_{ob} \rho' + k_{ob} \rho = F$ ($\tau$ is $\alpha_2$ for the letter's plant, the output
+    pole's time constant for ``drive_plants``):
 
-    $e_2 = \alpha_2 + p c_{ob}$, $e_1 = \alpha_1 + p k_{ob}$, $a_1 = e_1/e_2$,
+    $e_2 = \tau + p c_{ob}$, $e_1 = \alpha_1 + p k_{ob}$, $a_1 = e_1/e_2$,
     $a_2 = d_p c_{ob}/e_2$, $a_3 = d_p k_{ob}/e_2$, $a_4 = c_{ob}/e_2$, $a_5 = k_{ob}/e_2$.
+    """
+    e2 = tau + p * c_ob
+    e1 = alpha1 + p * k_ob
+    return dict(a1=e1 / e2, a2=d_p * c_ob / e2, a3=d_p * k_ob / e2, a4=c_ob / e2, a5=k_ob / e2)
+
+
+def force_coefficients(P: PlantParams) -> ForceCoefficients:
+    r"""$a_1 \ldots a_5$ from the physical parameters (``contact_coefficients`` with
+    $\tau = \alpha_2$; SPEC §1, erratum 2), and the Bouc-Wen $A$, $B$, $\Gamma$.
+
     A ``GeneralizedPlantParams`` gives ``GeneralizedForceCoefficients`` (the same $a_i$, and
     its ``n``, ``d2``).
     """
     if hasattr(P, "force_coefficients"):  # a plant of its own kind (generalized, drive_plants)
         return P.force_coefficients()
-    e2 = P.alpha2 + P.p * P.c_ob
-    e1 = P.alpha1 + P.p * P.k_ob
-    return ForceCoefficients(
-        a1=e1 / e2,
-        a2=P.d_p * P.c_ob / e2,
-        a3=P.d_p * P.k_ob / e2,
-        a4=P.c_ob / e2,
-        a5=P.k_ob / e2,
-        A=P.A,
-        B=P.B,
-        Gamma=P.Gamma,
-    )
+    a = contact_coefficients(P.alpha1, P.alpha2, P.p, P.c_ob, P.k_ob, P.d_p)
+    return ForceCoefficients(**a, A=P.A, B=P.B, Gamma=P.Gamma)
 
 
 _COMMON = dict(alpha1=1.0, alpha2=0.001, c_ob=1.0)

@@ -4,14 +4,15 @@ $f' = -a_1 f + a_2 v + a_3 u - a_4 h' - a_5 h + \delta(t)$, $h' = $ Bouc-Wen$(h,
 
 A plant built from ``params.GeneralizedPlantParams`` (coefficients of type
 ``GeneralizedForceCoefficients``) uses the generalized law with exponent $n$ and the quadratic
-input term $d_2$ instead (issue 6); the dispatch is on the Python type, at trace time.
+input term $d_2$ instead; the dispatch is on the Python type, at trace time.
 """
 
 from __future__ import annotations
 
 from jax.typing import ArrayLike
 
-from piezojax.models.bouc_wen import bouc_wen_rate, generalized_bouc_wen_rate
+from piezojax.models.bouc_wen import bouc_wen_rate
+from piezojax.models.hysteresis import generalized_bouc_wen_rate
 from piezojax.models.params import ForceCoefficients, GeneralizedForceCoefficients
 
 

@@ -1,6 +1,6 @@
-"""The figure of a model comparison (``piezojax.compare``): measured and fitted loops side by side
-on the held-out window, one panel per model, and a panel of the held-out residuals of every model.
-Pyplot-free, saved atomically (``plots``)."""
+"""The figure of a model comparison (``piezojax.identify.compare``): measured and fitted loops side
+by side on the held-out window, one panel per model, and a panel of the held-out residuals of every
+model. Pyplot-free, saved atomically (``plots.simulation``)."""
 
 from __future__ import annotations
 

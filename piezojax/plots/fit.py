@@ -1,5 +1,6 @@
 """Figures of a fit: measured and simulated output over time, the residual, and the loop
-(output against input) measured and simulated. Pyplot-free, saved atomically (``plots``)."""
+(output against input) measured and simulated. Pyplot-free, saved atomically
+(``plots.simulation``)."""
 
 from __future__ import annotations
 

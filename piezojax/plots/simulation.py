@@ -91,7 +91,7 @@ def plot_simulation(
     """Write the panels of one run as PNGs into ``out_dir`` and return their paths.
 
     ``signals``: the trajectory's signals (``Trajectory.signals`` or a dict of arrays with the
-    names of ``closed_loop.SIGNAL_NAMES``; missing names skip their panels). ``l`` [mN] the
+    names of ``piezojax.SIGNAL_NAMES``; missing names skip their panels). ``l`` [mN] the
     barrier half-width; ``M1``, ``M2`` [mN/s] the saturation bounds, drawn when given and the
     σ signals are not identically zero (the baselines leave them zero). Files: ``force.png``,
     ``error.png``, ``control.png``, ``hysteresis.png``, ``observer_errors.png``,

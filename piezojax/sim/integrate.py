@@ -2,7 +2,7 @@ r"""Fixed-step explicit Runge–Kutta integration (RK4, Dormand–Prince 5 = Sim
 
 One function, ``rk_step``, advances $x' = F(x, w_i)$ over one step $\Delta t$ given the inputs
 $w_i$ already evaluated at the stage times $t + c_i \Delta t$ (signals are hoisted out of the
-step, ARCHITECTURE.md). Used by the closed loop and by the identification models alike.
+step, docs/design.md). Used by the closed loop and by the identification models alike.
 """
 
 from __future__ import annotations
@@ -13,6 +13,8 @@ from typing import Any
 
 import jax
 import numpy as np
+
+from piezojax.sim.hooks import NO_HOOKS, Hooks
 
 
 @dataclasses.dataclass(frozen=True)
@@ -90,20 +92,23 @@ def rk_step(
     dt: float,
     stage_inputs: Any,
     tab: Tableau,
+    hooks: Hooks = NO_HOOKS,
 ) -> tuple[Any, Any]:
     """One explicit RK step of $x' = F(x, w)$.
 
     ``vector_field(x, w) -> (dx, aux)``; ``stage_inputs`` is a pytree whose leaves have a leading
     axis of length ``tab.stages`` (the inputs at each stage time). Returns the new state and the
     ``aux`` of the first stage, i.e. the signals at the start of the step (what a Simulink
-    "major step" logs).
+    "major step" logs). ``hooks`` (``sim.hooks``, bound to the step): each stage's state passes
+    ``hooks.stage_state`` before ``vector_field`` reads it, each derivative ``hooks.stage_rate``.
     """
     ks = []
     aux0 = None
     for i in range(tab.stages):
-        xi = _axpy(x, dt, tab.a[i], ks)
+        xi = hooks.stage_state(_axpy(x, dt, tab.a[i], ks))
         wi = jax.tree.map(lambda w, i=i: w[i], stage_inputs)
         k, aux = vector_field(xi, wi)
+        k = hooks.stage_rate(k)
         if i == 0:
             aux0 = aux
         ks.append(k)

@@ -11,7 +11,7 @@ disturbance is $c = \rho\,\min(D/\max|\rho|, R\Delta/\max|\Delta\rho|)$, which a
 at least one bound (a larger disturbance is the stronger one; its shape is what is searched).
 
 Objective (ascended): the smooth maximum $\frac1\beta \log\sum_n \exp(\beta\min(|e_n|/l, 1.5))$
-(``sweep.online_metrics``' ``soft_max_ratio``, capped so that it stays bounded once the barrier
+(``sim.run.online_metrics``' ``soft_max_ratio``, capped so that it stays bounded once the barrier
 is broken), by Adam from ``starts`` random starts ``vmap``-ed together. The barrier is *broken*
 when the exact $\max_n |e_n|/l \ge 1$ for some start at some iterate (or a run diverges).
 
@@ -19,7 +19,7 @@ when the exact $\max_n |e_n|/l \ge 1$ for some start at some iterate (or a run d
 attack breaks the barrier, and ``random_search`` does the same with the best of $N$ random
 disturbances per bound from the attack's own start distribution, $N$ = the number of closed-loop
 simulations the attack is allowed per bound (``starts × iterations``; each gradient evaluation is
-counted as one simulation, although it costs about 3 forward runs).
+counted as one simulation, although it costs several forward runs).
 """
 
 from __future__ import annotations
@@ -37,9 +37,12 @@ from jax.typing import ArrayLike
 
 from piezojax import limits
 from piezojax._pytree import pytree_dataclass, replace
+from piezojax.gradients.strategy import Strategy
 from piezojax.models.signals import SignalSum
-from piezojax.sim.loop import LoopParams, Scenario, SimSettings
-from piezojax.sim.online import online_metrics
+from piezojax.sim.loop import LoopParams, Scenario
+from piezojax.sim.run import AUTO, online_metrics, simulate
+from piezojax.sim.settings import SimSettings
+from piezojax.studies.memory import gradient_bytes
 
 #: The objective's cap on |e|/l (bounded once broken; 1.5 keeps a gradient through the barrier).
 CAP = 1.5
@@ -138,10 +141,8 @@ def check_attack(spec: AttackSpec, settings: SimSettings, itemsize: int = 8) -> 
     cannot run: knots ``spacing`` longer than ``t_end`` (the second knot past the horizon: the
     search would shape one partial straight segment), or ``starts`` whose memory cannot fit. Each start keeps its raw knots, Adam's two
     moments, the gradient and the projected knots (8 vectors of knots), and its reverse-mode
-    gradient through the loop (``sweep.gradient_bytes``); the history keeps 2 numbers per
+    gradient through the loop (``studies.memory.gradient_bytes``); the history keeps 2 numbers per
     iteration (64 bytes each as Python objects)."""
-    from piezojax.studies.sweep import gradient_bytes
-
     if spec.spacing > settings.t_end:
         raise ValueError(
             f"'attack.spacing' = {spec.spacing:g} s is longer than simulation.t_end = "
@@ -167,8 +168,10 @@ def _scenario_with(scenario: Scenario, knots: Array, spacing: float, on_top: boo
     return replace(scenario, disturbance=SignalSum((scenario.disturbance, d)) if on_top else d)
 
 
-def evaluate_knots(params, scenario, settings, spec: AttackSpec, knots: Array) -> dict:
-    """``online_metrics`` of the loop under the disturbance ``knots`` (unbatched)."""
+def evaluate_knots(params, scenario, settings, spec: AttackSpec, knots: Array,
+                   gradient: Strategy = AUTO) -> dict:  # fmt: skip
+    """``online_metrics`` of the loop under the disturbance ``knots`` (unbatched); ``gradient``
+    how its derivative is computed (``piezojax.gradients``)."""
     sc = _scenario_with(scenario, knots, spec.spacing, spec.on_top)
     return online_metrics(
         params,
@@ -178,17 +181,18 @@ def evaluate_knots(params, scenario, settings, spec: AttackSpec, knots: Array) -
         cap=CAP,
         checkpoint=spec.checkpoint,
         soft_after=spec.soft_after,
+        gradient=gradient,
     )
 
 
-def _objective(raw, bound, params, scenario, settings, spec):
+def _objective(raw, bound, params, scenario, settings, spec, gradient):
     knots = project(raw, bound, spec.rate_per_bound * bound, spec.spacing)
-    m = evaluate_knots(params, scenario, settings, spec, knots)
+    m = evaluate_knots(params, scenario, settings, spec, knots, gradient)
     ratio = jnp.where(m["finite"], m["max_abs_e"] / params.controller.l, jnp.inf)
     return m["soft_max_ratio"], ratio
 
 
-def _make_step(settings: SimSettings, spec: AttackSpec):
+def _make_step(settings: SimSettings, spec: AttackSpec, gradient: Strategy):
     opt = optax.chain(optax.zero_nans(), optax.clip_by_global_norm(10.0),
                       optax.adam(spec.learning_rate))  # fmt: skip
     grad = jax.value_and_grad(_objective, has_aux=True)
@@ -196,7 +200,7 @@ def _make_step(settings: SimSettings, spec: AttackSpec):
     @jax.jit
     def update(raw, state, bound, params, scenario):
         def one(r, s):
-            (obj, ratio), g = grad(r, bound, params, scenario, settings, spec)
+            (obj, ratio), g = grad(r, bound, params, scenario, settings, spec, gradient)
             upd, s = opt.update(jax.tree.map(jnp.negative, g), s, r)  # ascent
             return optax.apply_updates(r, upd), s, obj, ratio
 
@@ -208,24 +212,26 @@ def _make_step(settings: SimSettings, spec: AttackSpec):
 _CACHE: dict = {}
 
 
-def _compiled(settings, spec):
-    key = (settings, spec)
+def _compiled(settings, spec, gradient):
+    key = (settings, spec, gradient)
     if key not in _CACHE:
-        opt, update = _make_step(settings, spec)
-        fwd = jax.jit(jax.vmap(lambda r, b, p, s: _objective(r, b, p, s, settings, spec),
+        opt, update = _make_step(settings, spec, gradient)
+        fwd = jax.jit(jax.vmap(lambda r, b, p, s: _objective(r, b, p, s, settings, spec, gradient),
                                in_axes=(0, None, None, None)))  # fmt: skip
         _CACHE[key] = (opt, update, fwd)
     return _CACHE[key]
 
 
 def gradient_attack(params: LoopParams, scenario: Scenario, settings: SimSettings, spec: AttackSpec,
-           bound: float, key: Array | None = None, stop_when_broken: bool = True) -> dict:  # fmt: skip
+           bound: float, key: Array | None = None, stop_when_broken: bool = True,
+           gradient: Strategy = AUTO) -> dict:  # fmt: skip
     """Gradient ascent at one bound $D$ from ``spec.starts`` random starts.
 
     Returns ``broken`` (max|e|/l ≥ 1 at some iterate), ``best_ratio`` (the largest exact
     max|e|/l seen), ``best_knots`` (its disturbance), ``simulations`` (gradient evaluations,
     starts × iterations run), ``history`` (best ratio per iteration), ``objective`` (the best
-    start's smooth maximum per iteration), ``wall_time_s``.
+    start's smooth maximum per iteration), ``wall_time_s``. ``gradient``: how the ascent's
+    gradient is computed (``piezojax.gradients``; the configuration's ``[simulation]`` keys).
     """
     dtype = jnp.result_type(params.plant.A)
     check_attack(spec, settings, jnp.dtype(dtype).itemsize)
@@ -234,7 +240,7 @@ def gradient_attack(params: LoopParams, scenario: Scenario, settings: SimSetting
     raw = jax.vmap(lambda k: random_raw(k, n, spec.spacing, dtype))(
         jax.random.split(key, spec.starts)
     )
-    opt, update, _ = _compiled(settings, spec)
+    opt, update, _ = _compiled(settings, spec, gradient)
     state = jax.vmap(opt.init)(raw)
     b = jnp.asarray(bound, dtype)
     best, best_raw, hist, objs, sims = -np.inf, raw[0], [], [], 0
@@ -265,7 +271,7 @@ def random_search(params: LoopParams, scenario: Scenario, settings: SimSettings,
     check_attack(dataclasses.replace(spec, starts=1), settings, jnp.dtype(dtype).itemsize)
     nk = n_knots(settings.t_end, spec.spacing)
     key = jax.random.PRNGKey(spec.seed + 1_000_003) if key is None else key
-    _, _, fwd = _compiled(settings, spec)
+    _, _, fwd = _compiled(settings, spec, AUTO)
     b = jnp.asarray(bound, dtype)
     best, best_raw = -np.inf, None
     t0 = time.perf_counter()
@@ -319,8 +325,6 @@ def bisect(search, spec: AttackSpec, log=None) -> dict:
 
 def simulate_knots(params, scenario, settings, spec: AttackSpec, knots: ArrayLike):
     """The full trajectory (``simulate``) under the disturbance ``knots`` (for plots/CSV)."""
-    from piezojax.sim.loop import simulate
-
     knots = jnp.asarray(knots, jnp.result_type(params.plant.A))
     sc = _scenario_with(scenario, knots, spec.spacing, spec.on_top)
     return simulate(params, sc, settings, check=False)
