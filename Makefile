@@ -3,10 +3,11 @@ PYTHON ?= python3
 VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
-# pytest-xdist workers: most of a test's time is one thread running small XLA loops, so one
-# process per core beats one process; work stealing evens out the last minutes (docs/testing.md)
+# pytest-xdist workers: most of a test's time is one thread compiling small XLA programs, so one
+# process per core beats one process. Each module whose tests share compiled programs is one unit
+# of work (an xdist group), the longest first (tests/conftest.py; docs/testing.md)
 TEST_WORKERS ?= auto
-XDIST := -n $(TEST_WORKERS) --dist worksteal
+XDIST := -n $(TEST_WORKERS) --dist loadgroup
 
 .PHONY: demo test test-slow test-oldest lint docs bench clean
 
@@ -26,7 +27,8 @@ $(STAMP): pyproject.toml
 demo: $(STAMP)
 	$(PY) experiments/reproduce_paper.py --out results/paper --force
 
-test: $(STAMP) lint docs
+# the suite's tests/test_docs.py builds the site with mkdocs build --strict (make docs does too)
+test: $(STAMP) lint
 	$(PY) -m pytest -q $(XDIST)
 
 test-slow: $(STAMP)

@@ -31,6 +31,10 @@ XLA_CACHE_ENV = dict(JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
 def pytest_configure(config):
     """The run's compilation cache: made by the controlling process (xdist's, or the only one)
     and inherited through the environment by every process it starts."""
+    # xdist hands out the units in this order (pytest_collection_modifyitems), not re-sorted by
+    # their number of tests (``--no-loadscope-reorder`` of pytest-xdist >= 3.8: set here, as the
+    # lowest version that pyproject.toml admits would refuse it on the command line)
+    config.option.loadscopereorder = False
     if os.environ.get("PIEZOJAX_TEST_XLA_CACHE", "1") == "0":
         return
     if not hasattr(config, "workerinput"):
@@ -47,6 +51,30 @@ def pytest_unconfigure(config):
     path = getattr(config, "piezojax_xla_cache", None)
     if path is not None:
         shutil.rmtree(path, ignore_errors=True)
+
+
+#: The modules that take longest, in that order, first: pytest-xdist (``make test``: ``--dist
+#: loadgroup``) hands out work in the order of the collection, so that none of them starts last
+#: while the other workers idle (docs/testing.md). A module missing here only runs later.
+LONGEST_FIRST = (
+    "test_tune", "test_docs", "test_identify", "test_hysteresis_models", "test_sweep",
+    "test_hostile_identify", "test_drive_plants", "test_cli", "test_output_safety",
+    "test_sensitivity", "test_closed_loop", "test_gradients", "test_fit_plant", "test_digital",
+    "test_delay", "test_attack",
+)  # fmt: skip
+
+#: Modules whose tests share no compiled program, fixture or subprocess: each of their tests is
+#: a unit of work of its own. Every other module is one unit, run by one worker, which compiles
+#: what its tests share once.
+INDEPENDENT_TESTS = {"test_sensitivity", "test_closed_loop", "test_gradients"}
+
+
+def pytest_collection_modifyitems(config, items):
+    rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
+    for item in items:
+        if item.path.stem not in INDEPENDENT_TESTS:
+            item.add_marker(pytest.mark.xdist_group(item.path.stem))
+    items.sort(key=lambda item: rank.get(item.path.stem, len(rank)))  # stable: in file order
 
 
 @pytest.fixture(scope="session")

@@ -85,6 +85,7 @@ ATTACK = dict(starts=4, iterations=4, spacing=0.02, learning_rate=0.5, soft_afte
               bound=20.0, bisection_steps=2, max_doublings=2)  # fmt: skip
 
 
+@pytest.mark.slow
 def test_gradient_ascent_raises_the_objective_and_counts_simulations(loop):
     params, scenario, settings = loop
     spec = AttackSpec(**ATTACK)

@@ -7,6 +7,7 @@ import io
 import json
 import math
 import pathlib
+import shutil
 import subprocess
 import sys
 
@@ -145,11 +146,10 @@ def test_no_temporary_files_left(short_run):
 # simulate: the output directory
 
 
-def test_existing_output_dir_needs_force(tmp_path):
+def test_existing_output_dir_needs_force(tmp_path, short_run):
     config = paper_variant(tmp_path, "short.toml", SHORT)
     out = tmp_path / "out"
-    rc, _, stderr = run("simulate", config, "--out", out)
-    assert rc == 0, stderr
+    shutil.copytree(short_run["out"], out)  # a directory that a run of piezojax wrote
     (out / "old.txt").write_text("from the previous run")
     rc, stdout, stderr = run("simulate", config, "--out", out)
     assert rc == 2 and stdout == ""

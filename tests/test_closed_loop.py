@@ -127,7 +127,9 @@ def test_sampled_mode_nominal_paper_scenario_matches_solve_ivp():
 # --- 2. convergence order in dt ---------------------------------------------------------------
 
 
-@pytest.mark.parametrize("method, order", [("rk4", 4), ("dopri5", 5)])
+@pytest.mark.parametrize(
+    "method, order", [("rk4", 4), pytest.param("dopri5", 5, marks=pytest.mark.slow)]
+)
 def test_sampled_mode_convergence_order(method, order):
     """Ts fixed at 10 ms, substep dt = Ts/1, /2, /4, /8; v is held and Gamma = 0, so the ODE is
     analytic between samples and the global error is C dt^p. Successive differences
@@ -145,6 +147,7 @@ def test_sampled_mode_convergence_order(method, order):
     assert np.all(np.abs(p_obs - order) < 0.4), p_obs
 
 
+@pytest.mark.slow
 def test_paper_mode_is_first_order_in_dt():
     """The published loop uses one-step memories of h', so it is a sampled-data system whose
     period is dt: its result moves O(dt) as dt halves (SPEC §5), and little in absolute terms."""

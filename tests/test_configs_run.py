@@ -5,7 +5,7 @@ starts, a 0.4 s data window; nothing else changes, so every code path the config
 mode, family, printing of the results) still runs.
 
 The default suite reads every config at full size as its subcommand does before the work
-(``test_shipped_config_parses``) and runs two of them end to end; the end-to-end runs of the
+(``test_shipped_config_parses``) and runs one of them end to end (a fit of a shipped record); the end-to-end runs of the
 others are in ``make test-slow`` (each compiles its own programs, and every subcommand's
 command line runs end to end in the default suite on a small config of its own: test_cli,
 test_sweep, test_tune, test_attack, test_identify_cli, test_compare, test_hostile_identify)."""
@@ -118,11 +118,11 @@ def write_shortened(name: str, tmp: pathlib.Path) -> pathlib.Path:
     return path
 
 
-#: The configs run end to end in the default suite: a fit of a shipped record (the data window's
-#: shortening) and a sweep (the draws'); the others run in ``make test-slow`` (module docstring).
+#: The config run end to end in the default suite: a fit of a shipped record (the data window's
+#: shortening); the others run in ``make test-slow`` (module docstring).
 #: There compare fits seven models, and the Prandtl-Ishlinskii fit's command line is also run by
 #: tests/test_hostile_identify.py.
-DEFAULT = {"fit_piezo_sparse.toml", "sweep_uncertainty.toml"}
+DEFAULT = {"fit_piezo_sparse.toml"}
 
 
 def parse_shipped(path: pathlib.Path):

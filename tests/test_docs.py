@@ -1,6 +1,7 @@
 """The documentation cannot rot: the configuration reference is regenerated and compared, every
-Python example of README.md and docs/*.md is run, the API page lists the public API, and the
-site builds with ``mkdocs build --strict`` (broken links and anchors fail it).
+Python example of README.md (in the default suite) and of docs/*.md (``make test-slow``) is run,
+the API page lists the public API, and the site builds with ``mkdocs build --strict`` (broken
+links and anchors fail it).
 
 Examples run in one subprocess (started from this file, ``--run-examples``), each file in a
 fresh namespace, its blocks in order, with float64 switched off between files (each page must
@@ -146,11 +147,17 @@ def test_api_page_lists_the_public_api():
     assert len(listed) == len(set(listed)), "a name is listed twice in docs/api.md"
 
 
-def test_examples_run(tmp_path):
-    """Every ```python block of README.md and docs/*.md runs without an exception, each file's
-    blocks in order in a fresh namespace (skips only where a marker gives the reason)."""
+@pytest.mark.parametrize(
+    "pages", ["README", pytest.param("docs", marks=pytest.mark.slow)]
+)  # the front page's tour in the default suite; the pages' examples in make test-slow
+def test_examples_run(pages, tmp_path):
+    """Every ```python block of README.md (``README``) or of docs/*.md (``docs``) runs without
+    an exception, each file's blocks in order in a fresh namespace (skips only where a marker
+    gives the reason)."""
     files = []
     for path in documentation_files():
+        if (path.name == "README.md") != (pages == "README"):
+            continue
         blocks = [b for b in python_blocks(path) if b.skip is None]
         if blocks:
             files.append(dict(path=blocks[0].path,

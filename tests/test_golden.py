@@ -72,6 +72,7 @@ def test_simulate_config_matches_its_golden(name):
         )
 
 
+@pytest.mark.slow
 def test_sweep_matches_its_golden():
     want = GOLDEN["sweep"]
     got = RECORD.sweep_golden()

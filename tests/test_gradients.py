@@ -50,6 +50,7 @@ def _ise(x, settings, gradient=Auto()):  # noqa: B008 (a frozen dataclass)
 REVERSE = Reverse()
 
 
+@pytest.mark.slow
 def test_grad_matches_central_differences_10s():
     st = SimSettings()  # the nominal 10 s, 1 ms, DOPRI5 paper loop
     x0 = jnp.asarray(X0)
@@ -74,6 +75,7 @@ def test_grad_matches_central_differences_10s():
     assert np.all(grad != 0.0)  # every parameter does reach the loss
 
 
+@pytest.mark.slow
 def test_checkpointed_and_plain_gradients_agree():
     """The reverse pass (each step rematerialised), stored residuals (``remat=False``),
     checkpointed blocks (``checkpoint=True``: 100 blocks of 100 steps) and the default
@@ -90,6 +92,7 @@ def test_checkpointed_and_plain_gradients_agree():
         np.testing.assert_allclose(other, default, rtol=1e-10, atol=0, err_msg=str(g))
 
 
+@pytest.mark.slow
 def test_every_gradient_strategy_gives_the_same_gradient():
     """``Reverse``, ``ForwardSensitivity`` and ``Auto`` (forward sensitivities here) give one
     gradient of the ISE w.r.t. (k1, k2, θ) over 0.2 s: rounding only
@@ -153,6 +156,7 @@ def test_remat_and_checkpoint_shrink_the_stored_residuals():
     assert blocks < remat / 4, (remat, blocks)
 
 
+@pytest.mark.slow
 def test_checkpoint_blocks_cover_every_step():
     """Block length ceil(sqrt(N)), and a remainder block when it does not divide N: the same
     trajectory as the plain scan for N = 1 (one block), a square (50 x 50: 2500 steps) and a
@@ -171,6 +175,7 @@ def test_checkpoint_blocks_cover_every_step():
                                        err_msg=f"{t_end} {k}")  # fmt: skip
 
 
+@pytest.mark.slow
 def test_sampled_mode_gradient_finite_and_matches_fd():
     """A shorter sampled-mode run (the clean loop has no clips: kinks only at |v|, |h|)."""
     st = SimSettings(t_end=2.0, dt=1e-3, Ts=2e-3, mode="sampled")
@@ -207,6 +212,7 @@ def test_fusion_barriers_are_identities_in_value_jvp_and_vjp():
         _materialize(pred, (x,), "differentiated", False)
 
 
+@pytest.mark.slow
 def test_stacked_fusion_barrier_is_an_identity_under_every_transformation():
     """Several values pass ``materialize`` stacked (a primitive with its own batching, JVP and
     transpose rules): values, JVP, VJP, the linear transpose, vmap over some of the values, a

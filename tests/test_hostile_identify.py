@@ -244,6 +244,7 @@ def test_undecodable_config_is_named_in_fit_and_compare(tmp_path):
 # -- item 11: physical parameters that are lists -----------------------------------------------
 
 
+@pytest.mark.slow
 def test_prandtl_ishlinskii_fit_prints_its_physical_parameters(tmp_path, shared_data):
     """``piezojax fit configs/fit_piezo_pi.toml`` crashed with ``unsupported format string
     passed to list.__format__`` when printing the thresholds and weights (shortened here:

@@ -265,6 +265,7 @@ def test_prandtl_ishlinskii_against_exact_plays_and_lag():
     assert PRANDTL_ISHLINSKII.state_names[0] == "rho" and len(PRANDTL_ISHLINSKII.state_names) == 12
 
 
+@pytest.mark.slow
 def test_gbw_parameter_recovery():
     """Noise-free synthetic record of the generalized model (n = 1.6): the fit from a generic
     guess (n = 1, the classical start) recovers n, the loop parameters and the physical
@@ -313,7 +314,7 @@ def paper():
     return load_config(ROOT / "configs" / "paper.toml")
 
 
-@pytest.mark.parametrize("mode", ["paper", "sampled"])
+@pytest.mark.parametrize("mode", [pytest.param("paper", marks=pytest.mark.slow), "sampled"])
 def test_generalized_plant_defaults_are_classical(paper, mode):
     """At n = 1, d2 = 0 the generalized plant is the classical one: every signal to the
     rounding of two differently compiled programs (``rounding.rounding_atol``: bitwise equal
@@ -373,6 +374,7 @@ def test_generalized_force_model_against_actuator_and_object():
     np.testing.assert_allclose(a.y[0], F, atol=1e-7)
 
 
+@pytest.mark.slow
 def test_generalized_plant_gradient_in_n(paper):
     s = paper.settings.replace(t_end=0.2, mode="sampled", method="rk4")
     p = paper.params

@@ -184,7 +184,7 @@ def test_reverse_and_forward_gradients_agree():
 # -- recovery ---------------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("number", [1, 3])
+@pytest.mark.parametrize("number", [1, pytest.param(3, marks=pytest.mark.slow)])
 def test_noise_free_recovery_of_the_force_model(number):
     """Same discretisation for data and model: the optimum is exact, so the tolerance is the
     convergence tolerance (the issue's 1e-4 is the target; this gets ~1e-10)."""
@@ -208,6 +208,7 @@ def test_force_physical_inverts_the_combinations():
         assert phys[n] == pytest.approx(v, rel=1e-12), n
 
 
+@pytest.mark.slow
 def test_two_records_of_different_lengths_share_parameters_and_own_initial_states():
     truth = force_truth(1)
     recs = []
@@ -357,6 +358,7 @@ def test_loop_form_is_regular_at_the_quadratic_limit():
     assert math.isinf(displacement_physical(dict(p, q0=[0.0]))["A"])
 
 
+@pytest.mark.slow
 def test_displacement_recovery_near_the_quadratic_limit():
     """Synthetic data with B |u| << 1 (where the classical coordinates slide along a valley):
     the loop form converges and recovers k, a, g, B, alpha2 (noise-free, RK4, the fit's own

@@ -1,4 +1,5 @@
-"""Smoke tests of the figures: they are written, non-empty, and leak no pyplot state."""
+"""Smoke tests of the figures: they are written, non-empty, and leak no pyplot state (of loops
+run with Euler steps, which compile fastest: the figures do not depend on the integrator)."""
 
 import pathlib
 import subprocess
@@ -28,7 +29,7 @@ def short_run():
     """0.3 s of the nominal loop (paper mode) as NumPy arrays."""
     params = LoopParams.create(parameter_set(1))
     scenario = Scenario.create(Squdel.create(), PaperDisturbance.create(1.0))
-    traj = simulate(params, scenario, SimSettings(t_end=0.3, dt=1e-3))
+    traj = simulate(params, scenario, SimSettings(t_end=0.3, dt=1e-3, method="euler"))
     return {k: np.asarray(v) for k, v in traj.signals.items()}
 
 
@@ -49,7 +50,7 @@ def test_plot_simulation_writes_pngs(short_run, tmp_path):
 def test_plot_simulation_skips_saturations_for_baselines(tmp_path):
     params = LoopParams.create(parameter_set(1), controller=ControllerGains.create("pi_ff"))
     scenario = Scenario.create(Squdel.create(), PaperDisturbance.create(3.0))
-    traj = simulate(params, scenario, SimSettings(t_end=0.2, dt=1e-3))
+    traj = simulate(params, scenario, SimSettings(t_end=0.2, dt=1e-3, method="euler"))
     paths = plots.plot_simulation(traj.signals, tmp_path, l=0.65, M1=7.1, M2=16.0)
     assert "saturations.png" not in {p.name for p in paths}
     assert all(_is_png(p) for p in paths)

@@ -4,11 +4,11 @@ batch is within the width, ``ForwardSensitivity(max_scalars, width)`` sets the l
 derivatives as the reverse pass in every transformation, the switch at the thresholds, and the
 rule of ``Auto`` and of the configuration's gradient keys (``gradients.strategy``).
 
-The closed loop's identities run the paper's DOPRI5 in the first of them
-(``test_closed_loop_gradient_equals_the_reverse_pass``, and test_gradients over 10 s) and Euler
-steps in the others: what they check (chunks, batched and shared parameters, every parameter,
-every signal, the sampled mode's rule, ``online_metrics``) does not depend on the integrator,
-and a one-stage step compiles several times faster than six stages."""
+The closed loop's identities run Euler steps: what they check (the rule, vmap, chunks,
+batched and shared parameters, every parameter, every signal, the sampled mode's rule,
+``online_metrics``) does not depend on the integrator, and a one-stage step compiles several
+times faster than six stages. test_gradients compares the strategies, and the default gradient
+with central differences, on the paper's DOPRI5."""
 
 import dataclasses
 
@@ -164,6 +164,7 @@ def _spy_chunks(monkeypatch, chunk):
     return calls
 
 
+@pytest.mark.slow
 def test_toy_forward_sensitivities_of_a_large_batch_run_in_chunks(monkeypatch):
     """Past ``sensitivity.CHUNK`` members (here 2) the forward sensitivities run as a
     ``lax.map`` over chunks (5 members: two chunks and a remainder of one): grad of the batch,
@@ -242,7 +243,7 @@ def _ise(theta, settings, gradient=Auto(), names=("k1", "k2")):  # noqa: B008 (f
 def test_closed_loop_gradient_equals_the_reverse_pass():
     """grad of the ISE w.r.t. (k1, k2) over 1 s: forward sensitivities (the default) against
     the reverse pass (``REVERSE``) and central differences, also under vmap."""
-    st = SimSettings(t_end=1.0)
+    st = SimSettings(t_end=1.0, method="euler")
     x0 = jnp.asarray([120.0, 100.0])
     grad_rev = jax.jit(jax.grad(lambda x: _ise(x, st, REVERSE)))
     g_fwd = jax.jit(jax.grad(lambda x: _ise(x, st)))(x0)
@@ -259,6 +260,7 @@ def test_closed_loop_gradient_equals_the_reverse_pass():
     np.testing.assert_allclose(batched, loop, rtol=0, atol=derivative_atol(loop, st))
 
 
+@pytest.mark.slow
 def test_closed_loop_forward_sensitivities_in_chunks(monkeypatch):
     """With ``sensitivity.CHUNK`` = 2, the gradient of the summed ISE over a vmap of 4 gain
     pairs takes the forward sensitivities in two chunks and equals the reverse pass (the toy
@@ -285,6 +287,7 @@ def test_closed_loop_hessian_equals_the_reverse_pass():
                                atol=tol)  # fmt: skip
 
 
+@pytest.mark.slow
 def test_closed_loop_gradient_wrt_every_parameter():
     """The gradient w.r.t. every parameter of the loop (33 scalars: forward sensitivities at
     batch 1 by the width rule, at the width of the per-thunk runtime) equals the reverse
@@ -310,6 +313,7 @@ def test_closed_loop_gradient_wrt_every_parameter():
     assert nonzero >= 20
 
 
+@pytest.mark.slow
 def test_closed_loop_gradient_with_batched_gains():
     """Per-scenario (k1, k2) under vmap of a jitted simulation: t and f_ref, which no gain
     reaches, keep their shape, and the ISE gradient (its trapezoid weights come from t) equals
@@ -362,6 +366,7 @@ def test_pack_model_packs_the_perturbed_constants():
     assert packed[0].size == sum(np.size(w) for w in want) and packed[1] == []
 
 
+@pytest.mark.slow
 def test_closed_loop_reverse_pass_with_batched_and_shared_parameters():
     """Every parameter of the loop, the plants batched (two) and the rest shared, so that the
     packed constants of the reverse pass mix batched and shared entries: its gradient equals
@@ -389,6 +394,7 @@ def test_closed_loop_reverse_pass_with_batched_and_shared_parameters():
     assert nonzero >= 20
 
 
+@pytest.mark.slow
 def test_closed_loop_gradient_of_every_saved_signal_with_noise():
     """A loss on every saved signal (the Jacobian of each one is applied), with measurement
     noise: the gradient w.r.t. k1 by forward sensitivities equals the reverse pass's (the
@@ -500,6 +506,7 @@ def test_sampled_mode_gradient_takes_the_reverse_pass(monkeypatch):
     np.testing.assert_allclose(got, want, rtol=1e-10)
 
 
+@pytest.mark.slow
 def test_online_metrics_gradient_equals_the_reverse_pass():
     """``online_metrics`` (noise, a voltage limit): the gradient of a mix of its metrics
     w.r.t. (k1, theta) by forward sensitivities (``Auto``) equals the reverse pass's."""

@@ -103,6 +103,7 @@ def assert_columns_equal(a, b, names=METRIC_NAMES, rtol=1e-12):
         np.testing.assert_allclose(x, y, rtol=rtol, atol=rtol * scale, err_msg=k)
 
 
+@pytest.mark.slow
 def test_online_metrics_equal_trajectory_metrics():
     config, _ = parse_sweep_config(tomllib.loads(sweep_text()))
     dist = ScenarioDistribution(DisturbanceFamily("mixed"), PlantUncertainty(0.2), 0.05, 0.5)

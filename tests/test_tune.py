@@ -221,6 +221,7 @@ def _spec():
     return parse_tune_config(tomllib.loads(tune_text()))[1]
 
 
+@pytest.mark.slow
 def test_evaluate_equals_simulate_with_the_tuned_gains(problem, tuner):
     """The tuner swaps the tuned observer and controller into each drawn scenario (drawn plant
     kept), with the scenario's own noise: its metrics equal a plain simulate run."""
@@ -264,6 +265,7 @@ def test_gradient_matches_finite_differences(problem, tuner):
     assert float(jnp.dot(g, d)) == pytest.approx(fd, rel=1e-5, abs=1e-9)
 
 
+@pytest.mark.slow
 def test_checkpointed_blocks_give_the_same_gradient(problem, tuner):
     """``tune.checkpoint = true`` (``jax.checkpoint`` around each block of online metrics, for
     memory) changes nothing but memory."""
@@ -284,6 +286,7 @@ def test_checkpointed_blocks_give_the_same_gradient(problem, tuner):
     np.testing.assert_allclose(np.asarray(g1), g0, rtol=0, atol=derivative_atol(g0, s))
 
 
+@pytest.mark.slow
 def test_a_diverging_scenario_is_reported_not_averaged(problem, tuner):
     config, spec, _ = problem
     s = config.settings

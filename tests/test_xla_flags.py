@@ -53,6 +53,7 @@ def test_use_small_loops_leaves_the_users_options_alone(monkeypatch):
             use_small_loops(bad)
 
 
+@pytest.mark.slow
 def test_the_loop_of_one_scenario_is_one_kernel_in_this_process():
     """conftest turned the kernels on before the first computation, so the compiled scan of
     one scenario is a small call (one kernel), and one of 512 scenarios is not."""
