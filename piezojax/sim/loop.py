@@ -24,7 +24,12 @@ Two loop modes (SPEC §5), chosen by ``SimSettings.mode``:
     force, the voltage and the observer state, evaluates $\hat h'$ with the previous sample's
     $v_{k-1}$ (the only value it can know, which breaks the algebraic loop at the controller's
     period), computes $v_k$ and holds it; plant and observer are integrated exactly as written
-    (no clips, no memories) with ``Ts/dt`` RK substeps in between.
+    (no clips, no memories) with ``Ts/dt`` RK substeps in between. With ``measurement =
+    "continuous"`` (default) the observer and $\int e$ see the measured force at every solver
+    stage; with ``"held"`` they see what firmware sees (SPEC §5): the controller is
+    ``sim.digital.controller_step``, which reads $y_k$, $f^d(t_k)$, $f^{d\prime}(t_k)$ once per
+    period and integrates its own states (observer, $\int e$, the voltage u) with them held,
+    while the plant is integrated continuously with $v_k$ held.
 
 State vector $z = (f, h, u, \hat f, \hat h, \hat\delta, \int e)$; units mN, mN-equivalent, V, …
 A plant with internal states (``models.drive_plants``: plays, creep, a second pole) appends them
@@ -43,6 +48,7 @@ from piezojax.models.controllers import ControllerGains, control_law
 from piezojax.models.observer import ObserverGains, observer_gain
 from piezojax.models.params import ForceCoefficients, PlantParams, force_coefficients
 from piezojax.models.plant import force_rate, hysteresis_rate
+from piezojax.sim.digital import ControllerState, check_digital, controller_update, params_of
 from piezojax.sim.hooks import NO_HOOKS, Hooks
 from piezojax.sim.integrate import rk_step, tableau
 from piezojax.sim.settings import SimSettings
@@ -303,6 +309,52 @@ def _sampled_step(m: LoopModel, carry: LoopCarry, w: dict, noise, settings: SimS
     return z_new, mem_new, out
 
 
+def _held_step(m: LoopModel, carry: LoopCarry, w: dict, noise, settings: SimSettings,
+               held, hook):  # fmt: skip
+    r"""SPEC §5's held measurement: the digital controller (``sim.digital.controller_update``)
+    reads $y_k$ = the sensed $f(t_k)$ and $f^d(t_k)$, $f^{d\prime}(t_k)$ and advances its own
+    states over the period; the plant ($f$, $h$, its internal states) is integrated with
+    ``substeps`` RK steps with $v_k$ held, its voltage starting from the controller's $u_k$.
+
+    The carry's $u$ is the controller's (the voltage it commands): the plant's $u(t)$ within the
+    period is $u_k + (t - t_k) v_k$, which ends, to rounding, where the controller's does (the
+    same steps of the same rate), and the next period starts from the controller's, so that the
+    loop's controller is ``controller_step`` iterated on its own state, exactly."""
+    check_digital(m.gains.kind, settings)
+    z = carry.z
+    n_x = _n_internal(m.plant)
+    f, h, u = z[0], z[1], z[2]
+    wk = jax.tree.map(lambda a: a[0, 0], w)
+    y = _sense(f, held, noise)
+    cs = ControllerState(u=u, f_hat=z[3], h_hat=z[4], delta_hat=z[5], int_e=z[6], v=carry.mem[0])
+    cp = params_of(m.model, m.K, m.gains, settings)
+    cs_new, v, law = controller_update(cp, cs, y, wk["f_ref"], wk["f_ref_rate"])
+    v = hook.control(v)
+
+    def field(zs, wi):
+        f, h, u = zs[:3]
+        h_dot, x_dot = _plant_h_rate(m.plant, h, u, v, zs[3] if n_x else None)
+        f_dot = force_rate(m.plant, f, u, v, h_dot, h, wi["delta"])
+        return (f_dot, h_dot, v) + ((x_dot,) if n_x else ()), None
+
+    tab = tableau(settings.method)
+
+    def substep(zs, wj):
+        return rk_step(field, zs, settings.dt, wj, tab, hook)[0], None
+
+    zp = (f, h, u) + ((z[7:],) if n_x else ())
+    zp_new, _ = jax.lax.scan(substep, zp, {"delta": w["delta"]})
+    cs_z = [cs_new.u, cs_new.f_hat, cs_new.h_hat, cs_new.delta_hat, cs_new.int_e]
+    z_new = jnp.stack([zp_new[0], zp_new[1], *cs_z]).astype(z.dtype)
+    if n_x:
+        z_new = jnp.concatenate([z_new, zp_new[3]])
+    x = z[7:] if n_x else None
+    aux = {k: law[k] for k in ("sigma1_arg", "sigma1", "sigma2_arg", "sigma2")}
+    out = _signals(z, v, _plant_h_rate(m.plant, h, u, v, x)[0], law["h_hat_dot"], wk, aux)
+    mem_new = jnp.stack([v, jnp.zeros_like(v)])
+    return z_new, mem_new, out
+
+
 def step(
     model: LoopModel,
     carry: LoopCarry,
@@ -329,6 +381,8 @@ def step(
     held = _measurement(carry, delay, settings)
     if settings.mode == "paper":
         z_new, mem_new, out = _paper_step(model, carry, w, noise, settings, held, hook)
+    elif settings.measurement == "held":
+        z_new, mem_new, out = _held_step(model, carry, w, noise, settings, held, hook)
     else:
         z_new, mem_new, out = _sampled_step(model, carry, w, noise, settings, held, hook)
     alive = carry.nonfinite_step < 0

@@ -21,6 +21,7 @@ SIGNAL_NAMES = (
 
 MODES = ("paper", "sampled")
 WIRINGS = ("published", "voltage")
+MEASUREMENTS = ("continuous", "held")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -38,6 +39,10 @@ class SimSettings:
     equations say (the sampled mode always does). ``max_delay`` (integer >= 0) the longest
     sensor delay, in sample periods ``period``, that a step can be asked for (input
     ``"delay"``): the length of the carry's buffer of past measured forces (0: no buffer).
+    ``measurement`` (sampled mode only) "continuous" lets the observer and ∫e see the measured
+    force at every solver stage; "held" is what firmware sees (SPEC §5): the controller reads
+    $y_k$, $f^d(t_k)$, $f^{d\prime}(t_k)$ once per period and integrates its own states with
+    them held (``sim.digital.controller_step``).
     """
 
     t_end: float = 10.0
@@ -50,6 +55,7 @@ class SimSettings:
     save: tuple[str, ...] | None = None
     wiring: str = "published"
     max_delay: int = 0
+    measurement: str = "continuous"
 
     def __post_init__(self):
         d = self.max_delay
@@ -75,6 +81,15 @@ class SimSettings:
         if abs(n - round(n)) > 1e-9 * n:
             raise ValueError(
                 f"simulation.t_end = {self.t_end} must be a multiple of the step {self.period}"
+            )
+        if self.measurement not in MEASUREMENTS:
+            raise ValueError(
+                f"simulation.measurement must be one of {MEASUREMENTS}, got {self.measurement!r}"
+            )
+        if self.measurement == "held" and self.mode != "sampled":
+            raise ValueError(
+                "simulation.measurement = 'held' needs mode = 'sampled' (the paper mode's "
+                "controller reads a plant signal, SPEC §3)"
             )
         if self.wiring not in WIRINGS:
             raise ValueError(f"simulation.wiring must be one of {WIRINGS}, got {self.wiring!r}")
@@ -106,4 +121,4 @@ class SimSettings:
         return dataclasses.replace(self, **kw)
 
 
-__all__ = ["MODES", "SIGNAL_NAMES", "WIRINGS", "SimSettings"]
+__all__ = ["MEASUREMENTS", "MODES", "SIGNAL_NAMES", "WIRINGS", "SimSettings"]
