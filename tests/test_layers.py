@@ -47,7 +47,8 @@ ALLOWED = {
 EXTRA = {"identify/compare.py": {"config", "io", "plots"}}
 #: Modules that state the equations (SPEC §1-5): no compiler or gradient machinery, whatever
 #: their layer may otherwise import.
-PHYSICS = ("models", "sim/loop.py", "sim/settings.py", "sim/integrate.py", "sim/metrics.py")
+PHYSICS = ("models", "sim/loop.py", "sim/settings.py", "sim/integrate.py", "sim/metrics.py",
+           "sim/digital.py")  # fmt: skip
 INTERNALS = re.compile(r"\bjax\.(interpreters|extend|_src|core)\b|from jax import (core|_src)")
 
 

@@ -46,6 +46,11 @@ MEANING: dict[str, dict[str, str]] = {
         "override the set's values",
         "source": '`"table"` (the printed Table I) or `"file"` (the published parameter file: '
         "sets 2 and 3 differ, [§1](model.md#parameter-sets)); needs `set`",
+        "fit": "path of a `fit.json` written by `piezojax fit` (relative to the config file's "
+        "folder): its model is this plant. Beside a `force` fit give the gauges `d_p` "
+        "(required) and `alpha1`, `c_ob` (default 1); beside a displacement-family fit `p`, "
+        "`c_ob` and `k_ob` (required); no `set`, `source` or other key "
+        "([identification](identification.md#a-fit-as-the-plant))",
         "alpha1": "α1, coefficient of ρ in the actuator equation (dimensionless)",
         "alpha2": "α2 [s], coefficient of ρ' (the actuator's time constant)",
         "d_p": "d_p [µm/V], static voltage-to-displacement gain",
@@ -98,6 +103,11 @@ MEANING: dict[str, dict[str, str]] = {
         "Ts": "controller period of the sampled mode [s], a multiple of `dt` (unset: `dt`)",
         "dtype": '`"float64"` or `"float32"` (the CLI enables float64 for a float64 config)',
         "clip": "the published ±clip on h' and the observer's rates (paper mode)",
+        "measurement": '`"continuous"` (the observer and ∫e see the measured force at every '
+        'solver stage) or `"held"` (what firmware sees, [SPEC §5](simulation.md#the-digital-'
+        "controller-what-firmware-sees)): the controller reads y(t_k), f^d(t_k), f^d'(t_k) "
+        "once per period and integrates its observer, ∫e and u with them held; needs "
+        '`mode = "sampled"` and a law other than `blf_full_state`',
         "checkpoint": "gradients by the reverse pass with checkpointed blocks of ⌈√N⌉ steps "
         "(long horizons: memory O(√N), one more forward pass; `Reverse(checkpoint=True)`)",
         "remat_step": "reverse mode recomputes each step from its start state instead of "
@@ -446,7 +456,7 @@ def simulate_sections() -> list[str]:
         ctl = cfg.params.controller
         probe = {s: _allowed_from_error(lambda s=s: C.parse_config(_with(base, s, {PROBE: 1})), s)
                  for s in ("plant", "model", "observer", "controller")}  # fmt: skip
-    if set(probe["plant"]) != {"set", "source", *PHYSICAL_NAMES}:
+    if set(probe["plant"]) != {"set", "source", "fit", *PHYSICAL_NAMES}:
         raise GeneratorError(f"[plant] keys changed: {probe['plant']}")
     if probe["model"] != probe["plant"]:
         raise GeneratorError("[model] no longer takes the keys of [plant]")
@@ -467,7 +477,8 @@ def simulate_sections() -> list[str]:
         "### `[plant]` (required) and `[model]`",
         "",
         "`[plant]` is the true plant. Give `set` (then any named key overrides that set's "
-        "value) or all nine physical parameters. `[model]` takes the same keys and is what "
+        "value), all nine physical parameters, or the `fit` of an actuator with its gauges. "
+        "`[model]` takes the same keys and is what "
         "the observer and controller assume (default: equal to `[plant]`; named keys without "
         "`set` override the plant's values). Every parameter must be finite; α1, α2, d_p, "
         "c_ob, k_ob, A > 0; p, B ≥ 0 ([model §1](model.md#1-plant)).",

@@ -57,6 +57,8 @@ def run_simulate(args: argparse.Namespace) -> int:
         feedback=ctl.feedback, n_samples=int(signals["t"].size), wall_time_s=wall,
         piezojax_version=__version__, jax_version=jax.__version__,
     )  # fmt: skip
+    if config.fits:  # the fit files of [plant]/[model] fit: path, sha256, model, gauges
+        run["fits"] = config.fits
     write_json(out / "metrics.json", dict(metrics, run=run))
     write_bytes(out / "config.toml", source)
     figures = plots.plot_simulation(

@@ -101,7 +101,7 @@ def run_sweep_command(args: argparse.Namespace) -> int:
 
     _initialize_distributed(args)  # first: parsing the config starts JAX's backend
     raw, source = read_raw(args.config)
-    config, spec = parse_sweep_config(raw)
+    config, spec = parse_sweep_config(raw, args.config.resolve().parent)
     if args.limit is not None and args.limit < 1:
         raise ConfigError(f"--limit must be >= 1, got {args.limit}")
     writer = jax.process_index() == 0
@@ -116,6 +116,8 @@ def run_sweep_command(args: argparse.Namespace) -> int:
     summary["run"].update(n_processes=jax.process_count(), config=str(args.config), mode=s.mode, method=s.method, dt=s.dt,
                           dtype=config.dtype, piezojax_version=__version__,
                           jax_version=jax.__version__)  # fmt: skip
+    if config.fits:  # the fit files of [plant]/[model] fit: path, sha256, model, gauges
+        summary["run"]["fits"] = config.fits
     out = staged.path
     cols = {k: np.asarray(v, dtype=float) for k, v in result.columns.items()}
     write_csv(out / "sweep.csv", cols, precision=12)
@@ -172,7 +174,7 @@ def run_attack_command(args: argparse.Namespace) -> int:
     from piezojax.studies.attack import bisect, gradient_attack, random_search, simulate_knots
 
     raw, source = read_raw(args.config)
-    config, spec, do_random = parse_attack_config(raw)
+    config, spec, do_random = parse_attack_config(raw, args.config.resolve().parent)
     staged = output_dir(args, args.config)
     p, sc, s = config.params, config.scenario, config.settings
     budget = spec.starts * spec.iterations
@@ -205,6 +207,8 @@ def run_attack_command(args: argparse.Namespace) -> int:
                  dtype=config.dtype, l=l, random_budget_per_bound=budget,
                  piezojax_version=__version__, jax_version=jax.__version__),
     )  # fmt: skip
+    if config.fits:  # the fit files of [plant]/[model] fit: path, sha256, model, gauges
+        summary["run"]["fits"] = config.fits
     files = ["attack.json", "config.toml"]
     worst = res_a["at_threshold"] or max(res_a["history"], key=lambda r: r["best_ratio"])
     tr = simulate_knots(p, sc, s, spec, worst["best_knots"])

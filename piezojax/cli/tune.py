@@ -34,8 +34,9 @@ from piezojax.cli.common import (
 from piezojax.io import write_json, write_text
 
 
-def tuned_toml(raw: dict, result) -> str:
-    """``DIR/tuned.toml``'s text, checked to parse back into a valid simulate configuration."""
+def tuned_toml(raw: dict, result, base=None) -> str:
+    """``DIR/tuned.toml``'s text, checked to parse back into a valid simulate configuration
+    (relative ``fit`` paths made absolute from ``base``, the input configuration's folder)."""
     import tomllib
 
     import tomli_w
@@ -43,7 +44,7 @@ def tuned_toml(raw: dict, result) -> str:
     from piezojax.config.simulation import parse_config
     from piezojax.config.tune import tuned_config
 
-    cfg = tuned_config(raw, result.params_tuned, result.gains_tuned)
+    cfg = tuned_config(raw, result.params_tuned, result.gains_tuned, base)
     text = "# Written by piezojax tune: the input configuration with the tuned gains.\n"
     text += tomli_w.dumps(cfg)
     parse_config(tomllib.loads(text))  # never write a file that `simulate` would refuse
@@ -64,7 +65,8 @@ def run_tune_command(args: argparse.Namespace) -> int:
     from piezojax.studies.tune import SET_TAGS, draw_set, trajectory, tune
 
     raw, source = read_raw(args.config)
-    config, spec, _ = parse_tune_config(raw)
+    base = args.config.resolve().parent  # relative fit paths start here
+    config, spec, _ = parse_tune_config(raw, base)
     staged = output_dir(args, args.config)
     s = config.settings
     progress = not args.no_progress and sys.stderr.isatty()
@@ -72,7 +74,7 @@ def run_tune_command(args: argparse.Namespace) -> int:
     sets = {k: draw_set(spec, k, config.params, config.scenario, s.t_end) for k in SET_TAGS}
     result = tune(spec, config.params, config.scenario, s, progress=progress, log=warn,
                   sets=sets, gradient=config.gradient)  # fmt: skip
-    text = tuned_toml(raw, result)
+    text = tuned_toml(raw, result, base)
     out = staged.path
     l = float(config.params.controller.l)
     test = result.metrics["test"]
@@ -100,6 +102,8 @@ def run_tune_command(args: argparse.Namespace) -> int:
                                after={k: test["per_scenario_after"][k] for k in REPORTED}),
         simulations=result.simulations,
     )  # fmt: skip
+    if config.fits:  # the fit files of [plant]/[model] fit: path, sha256, model, gauges
+        report["run"]["fits"] = config.fits
     write_text(out / "tuned.toml", text)
     write_json(out / "tune.json", report)
     copy_config(out, source)

@@ -5,11 +5,12 @@ and bad values raise ``ConfigError`` naming the key."""
 from __future__ import annotations
 
 import dataclasses
+import pathlib
 
 import numpy as np
 
 from piezojax.config.common import ConfigError, check_keys
-from piezojax.config.simulation import Config, parse_config
+from piezojax.config.simulation import Config, parse_config, require_classical
 from piezojax.studies.attack import AttackSpec, check_attack
 
 #: The keys of ``[attack]``: the fields of ``AttackSpec``, and whether to compare with random
@@ -17,10 +18,13 @@ from piezojax.studies.attack import AttackSpec, check_attack
 ATTACK_KEYS = (*(f.name for f in dataclasses.fields(AttackSpec)), "random_search")
 
 
-def parse_attack_config(raw: dict) -> tuple[Config, AttackSpec, bool]:
+def parse_attack_config(
+    raw: dict, base: pathlib.Path | None = None
+) -> tuple[Config, AttackSpec, bool]:
     """The base ``Config`` (every section but ``[attack]``), an ``AttackSpec`` from ``[attack]``
     (keys: the fields of ``piezojax.AttackSpec``, plus ``random_search = true|false``) and
-    whether to run the random-search comparison."""
+    whether to run the random-search comparison. ``base``: the folder that relative ``fit``
+    paths start from (the configuration file's)."""
     raw = dict(raw)
     if "attack" not in raw:
         raise ConfigError(
@@ -30,7 +34,7 @@ def parse_attack_config(raw: dict) -> tuple[Config, AttackSpec, bool]:
     rs = at.pop("random_search", True)
     if not isinstance(rs, bool):
         raise ConfigError(f"'attack.random_search' must be true or false, got {rs!r}")
-    config = parse_config(raw)
+    config = require_classical(parse_config(raw, base), "an attack config")
     try:
         spec = AttackSpec(**at)
     except (TypeError, ValueError) as err:

@@ -5,6 +5,7 @@ raise ``ConfigError`` naming the key."""
 from __future__ import annotations
 
 import math
+import pathlib
 
 import numpy as np
 
@@ -50,7 +51,7 @@ def _axis_from_table(i: int, t: dict) -> tuple[str, tuple[float, ...]]:
     return str(t["name"]), tuple(float(v) for v in vals)
 
 
-def parse_sweep_config(raw: dict) -> tuple[Config, SweepSpec]:
+def parse_sweep_config(raw: dict, base: pathlib.Path | None = None) -> tuple[Config, SweepSpec]:
     """Split a sweep configuration into the base ``Config`` (every section but ``[sweep]``,
     parsed by ``config.simulation.parse_config``) and a ``SweepSpec`` from ``[sweep]``::
 
@@ -63,8 +64,10 @@ def parse_sweep_config(raw: dict) -> tuple[Config, SweepSpec]:
         values = [1.0, 3.0]      # or start, stop, num (and log = true)
         [sweep.scenarios]        # config.scenarios.distribution_from_table
         ...
+
+    ``base``: the folder that relative ``fit`` paths start from (the configuration file's).
     """
-    config, sw = split_config(raw, "sweep", _SWEEP_KEYS, "a sweep config")
+    config, sw = split_config(raw, "sweep", _SWEEP_KEYS, "a sweep config", base)
     dist = distribution_from_table(sw.get("scenarios", {}), "sweep.scenarios")
     axes_t = sw.get("axis", [])
     if isinstance(axes_t, dict):

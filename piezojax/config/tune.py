@@ -6,6 +6,7 @@ Unknown keys and bad values raise ``ConfigError`` naming the key."""
 from __future__ import annotations
 
 import dataclasses
+import pathlib
 
 from piezojax import limits
 from piezojax.config.common import ConfigError, check_keys, integer, number, read_toml
@@ -23,7 +24,7 @@ _SET_KEYS = ("train", "validation", "test")
 _RANDOM_KEYS = ("seeds", "budget_factor")
 
 
-def parse_tune_config(raw: dict) -> tuple[Config, TuneSpec, dict]:
+def parse_tune_config(raw: dict, base: pathlib.Path | None = None) -> tuple[Config, TuneSpec, dict]:
     """Split a tuning configuration into the base ``Config`` (every section but ``[tune]``:
     a complete simulate configuration, whose gains are where tuning starts) and a
     ``TuneSpec``::
@@ -51,9 +52,10 @@ def parse_tune_config(raw: dict) -> tuple[Config, TuneSpec, dict]:
         [tune.random_search]      # used by experiments: seeds and budget multiple
         seeds = [0, 1, 2]
 
-    Returns ``(config, spec, extras)`` with ``extras`` the ``random_search`` table.
+    Returns ``(config, spec, extras)`` with ``extras`` the ``random_search`` table. ``base``:
+    the folder that relative ``fit`` paths start from (the configuration file's).
     """
-    config, tt = split_config(raw, "tune", _TUNE_KEYS, "a tuning config")
+    config, tt = split_config(raw, "tune", _TUNE_KEYS, "a tuning config", base)
     dist = distribution_from_table(tt.get("scenarios", {}), "tune.scenarios")
     kind = config.params.controller.kind
     names = tt.get("gains", [*OBSERVER_GAINS, *LAW_GAINS[kind]])
@@ -124,14 +126,20 @@ def parse_tune_config(raw: dict) -> tuple[Config, TuneSpec, dict]:
 
 def load_tune_config(path) -> tuple[Config, TuneSpec, dict]:
     """``parse_tune_config`` of a TOML file (``ConfigError`` on anything wrong)."""
-    return parse_tune_config(read_toml(path))
+    return parse_tune_config(read_toml(path), pathlib.Path(path).resolve().parent)
 
 
-def tuned_config(raw: dict, params: LoopParams, gains: dict[str, float]) -> dict:
+def tuned_config(raw: dict, params: LoopParams, gains: dict[str, float],
+                 base: pathlib.Path | None = None) -> dict:  # fmt: skip
     """The simulate configuration of ``raw`` (its ``[tune]`` dropped) with the observer of
-    ``params`` written as ``theta l_o k_o`` (``K3`` dropped: it named the old $k_o$) and the
-    tuned controller ``gains`` written into ``[controller]``."""
+    ``params`` written as ``theta l_o k_o`` (``K3`` dropped: it named the old $k_o$), the
+    tuned controller ``gains`` written into ``[controller]``, and relative ``fit`` paths made
+    absolute from ``base`` (the input configuration's folder: the tuned file lives elsewhere)."""
     out = {k: dict(v) if isinstance(v, dict) else v for k, v in raw.items() if k != "tune"}
+    for s in ("plant", "model"):
+        fit = out.get(s, {}).get("fit")
+        if base is not None and isinstance(fit, str) and not pathlib.Path(fit).is_absolute():
+            out[s]["fit"] = str((pathlib.Path(base) / fit).resolve())
     obs = {k: v for k, v in out.get("observer", {}).items() if k != "K3"}
     obs.update({n: float(getattr(params.observer, n)) for n in OBSERVER_GAINS})
     ctl = dict(out.get("controller", {}))
