@@ -38,6 +38,7 @@ ALLOWED = {
     },  # fmt: skip
     "io": set(),
     "limits": set(),
+    "export": {"models", "sim", "_xla"},
     "_pytree": set(),
     "__init__": {"models", "sim", "gradients", "_xla", "identify", "studies", "config"},
     "__main__": {"cli"},
