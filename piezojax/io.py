@@ -44,10 +44,9 @@ class OutputExistsError(FileExistsError):
 def atomic_path(path: str | os.PathLike) -> Iterator[pathlib.Path]:
     """Yield a temporary path beside ``path``; rename it onto ``path`` if the block succeeds."""
     path = pathlib.Path(path)
-    if _CLOSING.is_set():  # interrupted: write nothing more (a staging directory is going away)
-        raise KeyboardInterrupt
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=path.suffix, dir=path.parent)
+    with _LOCK:  # not while discard_all removes a staging directory (ensure_dir)
+        ensure_dir(path.parent)
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=path.suffix, dir=path.parent)
     os.close(fd)
     tmp = pathlib.Path(tmp)
     try:
@@ -264,6 +263,18 @@ def remove_recreated() -> None:
         for path in _DISCARDED:
             if path.exists():
                 shutil.rmtree(path, ignore_errors=True)
+
+
+def ensure_dir(path: str | os.PathLike) -> pathlib.Path:
+    """``mkdir -p path``, unless the process is ending after an interrupt: then
+    ``KeyboardInterrupt``, so that a writer still running cannot make a discarded staging
+    directory again. The check and the ``mkdir`` hold the lock that ``discard_all`` holds."""
+    path = pathlib.Path(path)
+    with _LOCK:
+        if _CLOSING.is_set():
+            raise KeyboardInterrupt
+        path.mkdir(parents=True, exist_ok=True)
+    return path
 
 
 def closing() -> bool:

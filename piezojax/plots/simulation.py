@@ -98,8 +98,7 @@ def plot_simulation(
     ``saturations.png``, ``hysteresis_loop.png``.
     """
     s = _np(signals)
-    out = pathlib.Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    out = io.ensure_dir(out_dir)  # not a staging directory that Ctrl-C discarded (io)
     t = s["t"]
     head = (title + ": ") if title else ""
     paths: list[pathlib.Path] = []
