@@ -124,11 +124,41 @@ def write_shortened(name: str, tmp: pathlib.Path) -> pathlib.Path:
 #: tests/test_hostile_identify.py.
 DEFAULT = {"fit_piezo_sparse.toml"}
 
+#: Configs whose plant is a fit (``[plant] fit``) -> the shipped fit config that makes it (the
+#: walkthrough's first step). Reading them needs that fit run at full size (a shortened fit need
+#: not converge, and a fit that did not converge is not a plant), so they are in make test-slow.
+FITTED = {"tune_bench.toml": "fit_piezo.toml"}
 
-def parse_shipped(path: pathlib.Path):
+
+@pytest.fixture(scope="module")
+def fits(tmp_path_factory, shared_data) -> dict[str, pathlib.Path]:
+    """fit.json of each config of ``FITTED``' values, made by ``piezojax fit`` at full size."""
+    out = {}
+    for source in sorted(set(FITTED.values())):
+        raw = tomllib.loads((CONFIGS / source).read_text())
+        raw["data"]["file"] = str((CONFIGS / raw["data"]["file"]).resolve())
+        raw.setdefault("optimizer", {})["progress"] = False
+        tmp = tmp_path_factory.mktemp(source.removesuffix(".toml"))
+        (tmp / source).write_text(tomli_w.dumps(raw))
+        rc, _, stderr = run("fit", tmp / source, "--out", tmp / "fit")
+        assert rc == 0, stderr
+        out[source] = tmp / "fit" / "fit.json"
+    return out
+
+
+def with_fit(raw: dict, name: str, fits: dict) -> dict:
+    """``raw`` with its ``[plant] fit`` pointing at the fit that ``FITTED[name]`` made."""
+    raw = tomllib.loads(tomli_w.dumps(raw))
+    raw["plant"]["fit"] = str(fits[FITTED[name]])
+    return raw
+
+
+def parse_shipped(path: pathlib.Path, fits: dict | None = None):
     """What the subcommand of the config at ``path`` reads and checks before its work: the
-    configuration, and a fit's record (the window of its data file)."""
+    configuration, and a fit's record (the window of its data file); ``fits`` for ``FITTED``."""
     raw = tomllib.loads(path.read_text())
+    if path.name in FITTED:
+        raw = with_fit(raw, path.name, fits)
     cmd = command(raw)
     if cmd == "fit":
         cfg = load_fit_config(path)
@@ -142,18 +172,24 @@ def parse_shipped(path: pathlib.Path):
     return parse[cmd](raw)
 
 
-@pytest.mark.parametrize("name", ALL)
+@pytest.mark.parametrize(
+    "name", [pytest.param(n, marks=pytest.mark.slow) if n in FITTED else n for n in ALL]
+)
 @pytest.mark.filterwarnings("ignore:plant. B = .* Lemma 5:UserWarning")  # sets 2, 3 (SPEC §1)
-def test_shipped_config_parses(name, shared_data):
+def test_shipped_config_parses(name, shared_data, request):
     """At full size (no shortening), with its data file where it names one."""
-    assert parse_shipped(CONFIGS / name)
+    fits = request.getfixturevalue("fits") if name in FITTED else None
+    assert parse_shipped(CONFIGS / name, fits)
 
 
 @pytest.mark.parametrize(
     "name", [n if n in DEFAULT else pytest.param(n, marks=pytest.mark.slow) for n in ALL]
 )
-def test_shipped_config_runs_from_the_cli(name, tmp_path, shared_data):
+def test_shipped_config_runs_from_the_cli(name, tmp_path, shared_data, request):
     config = write_shortened(name, tmp_path)
+    if name in FITTED:
+        raw = with_fit(tomllib.loads(config.read_text()), name, request.getfixturevalue("fits"))
+        config.write_text(tomli_w.dumps(raw))
     cmd = command(tomllib.loads(config.read_text()))
     extra = ["--no-progress"] if cmd in ("sweep", "tune", "attack") else []
     rc, stdout, stderr = run(cmd, config, "--out", tmp_path / "out", *extra)
