@@ -9,7 +9,7 @@ STAMP := $(VENV)/.installed
 TEST_WORKERS ?= auto
 XDIST := -n $(TEST_WORKERS) --dist loadgroup
 
-.PHONY: demo test test-slow test-oldest lint docs bench clean
+.PHONY: demo test test-slow test-oldest lint docs bench clean firmware-tools
 
 # The oldest versions that pyproject.toml admits: every dependency (and the build backend) pinned
 # to its lower bound (tools/oldest_constraints.py), in a venv of its own; test-oldest runs the
@@ -32,7 +32,7 @@ test: $(STAMP) lint
 	$(PY) -m pytest -q $(XDIST)
 
 test-slow: $(STAMP)
-	$(PY) -m pytest -q $(XDIST) -m slow
+	PIEZOJAX_TEST_FAST_COMPILE=0 $(PY) -m pytest -q $(XDIST) -m slow
 
 $(STAMP_OLDEST): pyproject.toml tools/oldest_constraints.py
 	rm -rf $(VENV_OLDEST)
@@ -58,6 +58,15 @@ docs: $(STAMP)
 
 bench: $(STAMP)
 	$(PY) benchmarks/bench_simulate.py --out results/bench
+
+# The cross-compiler of the Cortex-M4F build of `piezojax export` (docs/export.md): Debian's
+# packages, through sudo unless root, and QEMU to run check.c on an emulated MPS2 Cortex-M4F.
+# tests/test_export.py cross-compiles and emulates where they are on PATH.
+SUDO := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
+firmware-tools:
+	$(SUDO) apt-get update -q
+	$(SUDO) apt-get install -y -q gcc-arm-none-eabi binutils-arm-none-eabi libnewlib-arm-none-eabi
+	$(SUDO) apt-get install -y -q --no-install-recommends qemu-system-arm
 
 clean:
 	rm -rf $(VENV) $(VENV_OLDEST) results site .pytest_cache

@@ -25,6 +25,7 @@ nav:
   - Tuning: tuning.md
   - Sweeps: sweeps.md
   - Attacks: attacks.md
+  - Export to C: export.md
   - Performance: performance.md
   - Benchmark results: benchmarks.md
   - Design: design.md

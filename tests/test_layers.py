@@ -35,6 +35,7 @@ ALLOWED = {
         "plots",
         "io",
         "limits",
+        "export",
     },  # fmt: skip
     "io": set(),
     "limits": set(),

@@ -10,8 +10,8 @@ a subcommand runs (S not positive definite, B <= |Gamma|, ...) are printed as on
 ``piezojax: warning: <message>``.
 
 The subcommands live one per module (``simulate``, ``sweep`` and ``attack``, ``fit`` and
-``predict``, ``tune``, ``compare``); importing them registers them. Their shared helpers are in
-``piezojax.cli.common``."""
+``predict``, ``tune``, ``compare``, ``export``); importing them registers them. Their shared
+helpers are in ``piezojax.cli.common``."""
 
 from __future__ import annotations
 
@@ -40,6 +40,9 @@ from piezojax.cli import tune  # noqa: F401
 
 # isort: split
 from piezojax.cli import compare  # noqa: F401
+
+# isort: split
+from piezojax.cli import export  # noqa: F401
 
 # isort: split
 from piezojax.cli.common import (

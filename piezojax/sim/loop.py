@@ -309,6 +309,32 @@ def _sampled_step(m: LoopModel, carry: LoopCarry, w: dict, noise, settings: SimS
     return z_new, mem_new, out
 
 
+def plant_period(m: LoopModel, zp: tuple, v, delta, settings: SimSettings,
+                 hook: Hooks = NO_HOOKS) -> tuple:  # fmt: skip
+    r"""The true plant over one period $[t_k, t_k + T_s]$ with $v_k$ held, as the held
+    measurement integrates it (SPEC §5): ``zp`` = ``(f, h, u)``, plus the plant's internal
+    states (one array) for a plant with them, ``u`` [V] starting from the controller's $u_k$;
+    ``v`` [V/s] = $v_k$; ``delta`` [mN/s] the disturbance at the period's stage times (shape
+    ``(substeps, stages)``, ``stage_inputs(...)["delta"]`` of that step). ``settings.substeps``
+    steps of ``settings.method``; returns ``zp`` at $t_k + T_s$. A controller outside JAX (the
+    exported C, ``piezojax.export.sil``) closes the loop through it."""
+    n_x = _n_internal(m.plant)
+
+    def field(zs, wi):
+        f, h, u = zs[:3]
+        h_dot, x_dot = _plant_h_rate(m.plant, h, u, v, zs[3] if n_x else None)
+        f_dot = force_rate(m.plant, f, u, v, h_dot, h, wi["delta"])
+        return (f_dot, h_dot, v) + ((x_dot,) if n_x else ()), None
+
+    tab = tableau(settings.method)
+
+    def substep(zs, wj):
+        return rk_step(field, zs, settings.dt, wj, tab, hook)[0], None
+
+    zp_new, _ = jax.lax.scan(substep, tuple(zp), {"delta": delta})
+    return zp_new
+
+
 def _held_step(m: LoopModel, carry: LoopCarry, w: dict, noise, settings: SimSettings,
                held, hook):  # fmt: skip
     r"""SPEC §5's held measurement: the digital controller (``sim.digital.controller_update``)
@@ -330,20 +356,8 @@ def _held_step(m: LoopModel, carry: LoopCarry, w: dict, noise, settings: SimSett
     cp = params_of(m.model, m.K, m.gains, settings)
     cs_new, v, law = controller_update(cp, cs, y, wk["f_ref"], wk["f_ref_rate"])
     v = hook.control(v)
-
-    def field(zs, wi):
-        f, h, u = zs[:3]
-        h_dot, x_dot = _plant_h_rate(m.plant, h, u, v, zs[3] if n_x else None)
-        f_dot = force_rate(m.plant, f, u, v, h_dot, h, wi["delta"])
-        return (f_dot, h_dot, v) + ((x_dot,) if n_x else ()), None
-
-    tab = tableau(settings.method)
-
-    def substep(zs, wj):
-        return rk_step(field, zs, settings.dt, wj, tab, hook)[0], None
-
     zp = (f, h, u) + ((z[7:],) if n_x else ())
-    zp_new, _ = jax.lax.scan(substep, zp, {"delta": w["delta"]})
+    zp_new = plant_period(m, zp, v, w["delta"], settings, hook)
     cs_z = [cs_new.u, cs_new.f_hat, cs_new.h_hat, cs_new.delta_hat, cs_new.int_e]
     z_new = jnp.stack([zp_new[0], zp_new[1], *cs_z]).astype(z.dtype)
     if n_x:
