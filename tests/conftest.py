@@ -5,17 +5,28 @@ A run's processes (the pytest-xdist workers and the subprocesses that tests star
 compilation cache: a directory made for the run and removed at its end, so that a program that
 two workers, or two tests' wrappers of the same function, compile is compiled once per run. No
 run reads what an earlier one left, so a run from a fresh clone takes what any run takes; set
-``PIEZOJAX_TEST_XLA_CACHE=0`` to compile every program in every process (docs/testing.md)."""
+``PIEZOJAX_TEST_XLA_CACHE=0`` to compile every program in every process (docs/testing.md).
+The default suite compiles at XLA's backend optimisation level 0 (below)."""
 
 import os
 import pathlib
 import shutil
 import tempfile
 
-import jax
-import pytest
+#: ``make test`` compiles with XLA:CPU's backend optimisation level 0: compiling is most of the
+#: suite's time, and the level changes results only by rounding (which fused multiply-adds
+#: LLVM forms), which every tolerance of the suite allows. ``make test-slow`` compiles at the
+#: default level (``PIEZOJAX_TEST_FAST_COMPILE=0``). Set before JAX starts its backend, and
+#: inherited by the processes that tests start.
+if os.environ.get("PIEZOJAX_TEST_FAST_COMPILE", "1") != "0":
+    _flags = os.environ.get("XLA_FLAGS", "")
+    if "xla_backend_optimization_level" not in _flags:
+        os.environ["XLA_FLAGS"] = f"{_flags} --xla_backend_optimization_level=0".strip()
 
-from piezojax._xla.flags import use_small_loops
+import jax  # noqa: E402
+import pytest  # noqa: E402
+
+from piezojax._xla.flags import use_small_loops  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 use_small_loops()
@@ -60,7 +71,7 @@ LONGEST_FIRST = (
     "test_tune", "test_docs", "test_identify", "test_hysteresis_models", "test_sweep",
     "test_hostile_identify", "test_drive_plants", "test_cli", "test_output_safety",
     "test_sensitivity", "test_closed_loop", "test_gradients", "test_fit_plant", "test_digital",
-    "test_delay", "test_attack",
+    "test_export", "test_export_emit", "test_delay", "test_attack",
 )  # fmt: skip
 
 #: Modules whose tests share no compiled program, fixture or subprocess: each of their tests is
