@@ -20,8 +20,7 @@ STAMP_OLDEST := $(VENV_OLDEST)/.installed
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
-	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --quiet -e ".[test,docs]"
+	$(PY) -m pip install --quiet --disable-pip-version-check -e ".[test,docs]"
 	touch $(STAMP)
 
 demo: $(STAMP)

@@ -110,6 +110,7 @@ def run_cli(*argv):
     return rc, out.getvalue(), err.getvalue()
 
 
+@pytest.mark.slow
 def test_cli_attack_writes_its_files(tmp_path, loop):
     extra = "\n[attack]\n" + "".join(f"{k} = {v}\n" for k, v in ATTACK.items())
     config = tmp_path / "attack.toml"

@@ -217,6 +217,7 @@ def test_diverging_simulation_exits_1_and_names_the_time(tmp_path):
     assert not out.exists()
 
 
+@pytest.mark.slow
 def test_letter_eq36_goes_far_off_but_stays_finite(tmp_path):
     """The letter's (36) as printed (feedback from f_hat, SPEC §6.5): e(0) = -2 is outside the
     barrier; the loop runs away (SPEC: f(10) of order -100 mN) but never overflows, so it is a

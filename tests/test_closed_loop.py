@@ -90,6 +90,7 @@ def test_sampled_mode_matches_solve_ivp_with_hysteresis_kinks():
     assert err.max() < 2e-5, dict(zip(STATES, err, strict=True))
 
 
+@pytest.mark.slow
 def test_sampled_mode_nominal_paper_scenario_matches_solve_ivp():
     """The nominal scenario (PaperDisturbance with its jumps, set 1) in sampled mode, Ts = 5 ms
     (the BLF's linearised rate near e = 0 is k2/l^2 + k1 l^2 ~ 290 1/s, so Ts < 2/290 s keeps the
@@ -241,7 +242,7 @@ def _never_silent_nan(traj):
     assert finite or int(traj.nonfinite_step) >= 0
 
 
-@pytest.mark.parametrize("mode", ["sampled", "paper"])
+@pytest.mark.parametrize("mode", ["sampled", pytest.param("paper", marks=pytest.mark.slow)])
 def test_estimate_feedback_leaves_the_barrier_and_stays_finite(mode):
     """The letter's (36) as printed (f-hat in e and in a1 f): e(0) = f-hat(0) - f^d(0) = -2 is
     outside (-l, l), (l^2 - e^2) < 0 flips both saturations and the loop runs away. SPEC §6.5

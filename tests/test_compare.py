@@ -78,6 +78,7 @@ def test_information_criteria():
     assert aic == pytest.approx(ll + 10) and bic == pytest.approx(ll + 5 * math.log(1000))
 
 
+@pytest.mark.slow
 def test_compare_cli_writes_its_files_and_refuses_an_existing_dir(setup, tmp_path):
     out = tmp_path / "cmp"
     rc, so, se = run("compare", setup / "compare.toml", "--out", out)

@@ -5,10 +5,10 @@ starts, a 0.4 s data window; nothing else changes, so every code path the config
 mode, family, printing of the results) still runs.
 
 The default suite reads every config at full size as its subcommand does before the work
-(``test_shipped_config_parses``) and runs one of them end to end (a fit of a shipped record); the end-to-end runs of the
-others are in ``make test-slow`` (each compiles its own programs, and every subcommand's
-command line runs end to end in the default suite on a small config of its own: test_cli,
-test_sweep, test_tune, test_attack, test_identify_cli, test_compare, test_hostile_identify)."""
+(``test_shipped_config_parses``); the end-to-end runs are in ``make test-slow`` (each compiles
+its own programs; the command lines of simulate, sweep, fit, predict and export run end to end
+in the default suite on small configs of their own: test_cli, test_sweep, test_identify_cli,
+test_hostile_identify, test_export; those of tune, attack and compare in make test-slow)."""
 
 import pathlib
 import tomllib
@@ -118,11 +118,8 @@ def write_shortened(name: str, tmp: pathlib.Path) -> pathlib.Path:
     return path
 
 
-#: The config run end to end in the default suite: a fit of a shipped record (the data window's
-#: shortening); the others run in ``make test-slow`` (module docstring).
-#: There compare fits seven models, and the Prandtl-Ishlinskii fit's command line is also run by
-#: tests/test_hostile_identify.py.
-DEFAULT = {"fit_piezo_sparse.toml"}
+#: The configs run end to end in the default suite (none: module docstring).
+DEFAULT: set[str] = set()
 
 #: Configs whose plant is a fit (``[plant] fit``) -> the shipped fit config that makes it (the
 #: walkthrough's first step). Reading them needs that fit run at full size (a shortened fit need

@@ -50,7 +50,7 @@ def _paper():
     )
 
 
-@pytest.mark.parametrize("mode", ["paper", "sampled"])
+@pytest.mark.parametrize("mode", [pytest.param("paper", marks=pytest.mark.slow), "sampled"])
 def test_zero_delay_is_the_undelayed_loop_exactly(mode):
     params, sc = _paper()
     st = SimSettings(t_end=0.1, dt=1e-3, mode=mode, method="euler",
@@ -166,6 +166,7 @@ uncertainty = 0.1
 """
 
 
+@pytest.mark.slow
 def test_sweep_grid_over_sensor_delay():
     text = open("configs/paper.toml").read()
     for old, new in (("t_end = 10.0", "t_end = 0.2"), ('method = "dopri5"', 'method = "euler"')):

@@ -1,5 +1,5 @@
 """The documentation cannot rot: the configuration reference is regenerated and compared, every
-Python example of README.md (in the default suite) and of docs/*.md (``make test-slow``) is run,
+Python example of README.md and of docs/*.md is run (``make test-slow``),
 the API page lists the public API, and the site builds with ``mkdocs build --strict`` (broken
 links and anchors fail it).
 
@@ -147,9 +147,8 @@ def test_api_page_lists_the_public_api():
     assert len(listed) == len(set(listed)), "a name is listed twice in docs/api.md"
 
 
-@pytest.mark.parametrize(
-    "pages", ["README", pytest.param("docs", marks=pytest.mark.slow)]
-)  # the front page's tour in the default suite; the pages' examples in make test-slow
+@pytest.mark.slow  # a subprocess compiling every tour's programs (docs/testing.md)
+@pytest.mark.parametrize("pages", ["README", "docs"])
 def test_examples_run(pages, tmp_path):
     """Every ```python block of README.md (``README``) or of docs/*.md (``docs``) runs without
     an exception, each file's blocks in order in a fresh namespace (skips only where a marker

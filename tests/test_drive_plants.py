@@ -38,7 +38,7 @@ def _scenario():
     return Scenario.create(Squdel.create(), SumOfSines.create(**SINES))
 
 
-@pytest.mark.parametrize("mode", ["paper", "sampled"])
+@pytest.mark.parametrize("mode", [pytest.param("paper", marks=pytest.mark.slow), "sampled"])
 def test_zero_play_weights_are_the_linear_plant(mode):
     """w = 0, w0 = d_p: Y = d_p u, so h' = 0: the classical plant with A = B = Gamma = 0."""
     P = parameter_set(1)
@@ -132,7 +132,7 @@ def _loop_form(P):
     return dict(k=float(P.d_p - P.A), a=float(P.A * P.B), g=float(P.A * P.Gamma), B=float(P.B))
 
 
-@pytest.mark.parametrize("mode", ["paper", "sampled"])
+@pytest.mark.parametrize("mode", [pytest.param("paper", marks=pytest.mark.slow), "sampled"])
 def test_creep_plant_without_creep_is_the_classical_plant(mode):
     """kc = 0 and q(0) = -h(0): the loop form of set 1 itself, in both loop modes (the paper
     mode's delayed h' too: d_p = k + a/B makes the loop's h the classical A u - q)."""

@@ -224,6 +224,7 @@ def test_two_records_of_different_lengths_share_parameters_and_own_initial_state
     assert "h0[1]" in res.free_names
 
 
+@pytest.mark.slow
 def test_noisy_fit_error_bars_cover_the_truth():
     """1 % white output noise: every identifiable parameter within 3 reported sigma (one seed;
     the 9-of-10 2-sigma study is experiments/fit_force_recovery.py)."""

@@ -94,6 +94,7 @@ def test_toy_gradients_equal_reverse_mode_at_the_threshold(n_x):
         assert bool(seen) == (count <= 4), (count, seen)
 
 
+@pytest.mark.slow
 def test_toy_width_counts_the_batch_the_rule_sees():
     """With ``max_scalars`` 0 and ``width`` 6, x's 3 scalars take forward sensitivities
     unbatched and in a vmap of 2 (in either order of vmap and grad), not in a vmap of 3 nor in

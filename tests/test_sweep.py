@@ -180,6 +180,7 @@ def test_summary_and_map(sweep_config, chunked):
     assert q["q50"] <= q["q90"] <= q["q99"] <= q["max"] == chunked.columns["max_abs_e"].max()
 
 
+@pytest.mark.slow
 def test_reproduce_matches_the_row(sweep_config, chunked):
     config, spec = sweep_config
     i = int(np.argmax(chunked.columns["max_abs_e"]))
@@ -237,6 +238,7 @@ print(json.dumps(dict(devices=len(jax.devices()), n_devices=four.n_devices, chun
 """
 
 
+@pytest.mark.slow
 def test_sharded_over_four_cpu_devices_equals_one_device(chunked):
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4")
     proc = subprocess.run([sys.executable, "-c", SHARDED, str(ROOT / "tests")], env=env,

@@ -247,6 +247,7 @@ def test_evaluate_equals_simulate_with_the_tuned_gains(problem, tuner):
             np.testing.assert_allclose(m[k][i], float(ref[k]), rtol=rtol, err_msg=k)
 
 
+@pytest.mark.slow
 def test_gradient_matches_finite_differences(problem, tuner):
     config, spec, _ = problem
     s = config.settings
@@ -314,6 +315,7 @@ def test_a_diverging_scenario_is_reported_not_averaged(problem, tuner):
     assert np.isfinite(c) and n_bad == 1
 
 
+@pytest.mark.slow
 def test_tuning_lowers_the_objective_and_random_search_uses_the_same_box(problem, tuner):
     config, spec, _ = problem
     s = config.settings
@@ -360,6 +362,7 @@ def test_tuned_config_replaces_K3_by_the_observer_it_tuned(problem):
     assert out["observer"]["k_o"] == gains["k_o"] and out["controller"]["M2"] == gains["M2"]
 
 
+@pytest.mark.slow
 def test_cli_tune_writes_a_config_simulate_runs(tmp_path, capsys):
     cfg = tmp_path / "tune.toml"
     cfg.write_text(tune_text("pi_ff"))
