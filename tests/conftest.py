@@ -64,28 +64,35 @@ def pytest_unconfigure(config):
         shutil.rmtree(path, ignore_errors=True)
 
 
-#: The modules that take longest, in that order, first: pytest-xdist (``make test``: ``--dist
-#: loadgroup``) hands out work in the order of the collection, so that none of them starts last
-#: while the other workers idle (docs/testing.md). A module missing here only runs later.
+#: The modules whose tests run as one unit (an xdist group), longest first (their default-suite
+#: time measured on two cores, docs/testing.md): pytest-xdist (``make test``: ``--dist
+#: loadgroup``) hands out work in the order of the collection, so that no long unit starts last
+#: while the other worker idles. A module missing here runs after these, in file order.
 LONGEST_FIRST = (
-    "test_tune", "test_docs", "test_identify", "test_hysteresis_models", "test_sweep",
-    "test_hostile_identify", "test_drive_plants", "test_cli", "test_output_safety",
-    "test_sensitivity", "test_closed_loop", "test_gradients", "test_fit_plant", "test_digital",
-    "test_export", "test_export_emit", "test_delay", "test_attack",
+    "test_identify", "test_hysteresis_models", "test_tune", "test_cli", "test_drive_plants",
+    "test_export", "test_sweep", "test_export_emit", "test_digital", "test_fit_plant",
+    "test_hostile_identify", "test_output_safety", "test_scenarios", "test_delay",
+    "test_nonsmooth", "test_plots", "test_metrics", "test_api", "test_signals",
+    "test_identify_cli", "test_gauges", "test_reproduction", "test_docs", "test_hostile_sizes",
+    "test_attack", "test_golden", "test_configs_run",
 )  # fmt: skip
 
 #: Modules whose tests share no compiled program, fixture or subprocess: each of their tests is
-#: a unit of work of its own. Every other module is one unit, run by one worker, which compiles
-#: what its tests share once.
+#: a unit of work of its own, handed out last, so that the short units fill the end of the run
+#: on both workers. Every other module is one unit, run by one worker, which compiles what its
+#: tests share once.
 INDEPENDENT_TESTS = {"test_sensitivity", "test_closed_loop", "test_gradients"}
 
 
 def pytest_collection_modifyitems(config, items):
     rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
+    last = len(rank) + 1
     for item in items:
         if item.path.stem not in INDEPENDENT_TESTS:
             item.add_marker(pytest.mark.xdist_group(item.path.stem))
-    items.sort(key=lambda item: rank.get(item.path.stem, len(rank)))  # stable: in file order
+    # stable: in file order within a rank
+    items.sort(key=lambda item: last if item.path.stem in INDEPENDENT_TESTS
+               else rank.get(item.path.stem, len(rank)))  # fmt: skip
 
 
 @pytest.fixture(scope="session")

@@ -111,6 +111,7 @@ def test_gradient_wrt_play_weights_matches_finite_differences():
         assert float(g[i]) == pytest.approx(fd, rel=1e-5, abs=1e-12), i
 
 
+@pytest.mark.slow
 def test_vmap_over_pi_plants_equals_a_loop():
     P = parameter_set(1)
     st = SimSettings(t_end=0.5, mode="paper", method="euler")

@@ -89,7 +89,7 @@ def test_registered():
         assert m.gauge and m.__doc__ is not None
 
 
-@pytest.mark.parametrize("n", [1.0, 1.6, 0.7])
+@pytest.mark.parametrize("n", [1.0, 1.6, pytest.param(0.7, marks=pytest.mark.slow)])
 def test_gbw_against_solve_ivp(n):
     p = dict(BW, n=n)
     rec = sine_record()

@@ -272,6 +272,7 @@ def test_fixing_the_gauge_makes_it_unique():
     assert not res.warnings
 
 
+@pytest.mark.slow  # the CLI's twin runs by default (test_hostile_identify)
 def test_non_convergence_is_said():
     t = np.arange(0, 4.0, 2e-3)
     u = multisine(t, amplitude=60.0)

@@ -88,7 +88,7 @@ def _plain(s, l, u_limit):
     )  # fmt: skip
 
 
-@pytest.mark.parametrize("mode", ["grad", "jacfwd"])
+@pytest.mark.parametrize("mode", ["grad", pytest.param("jacfwd", marks=pytest.mark.slow)])
 def test_metric_derivatives_equal_the_plain_reductions(mode):
     s = _trajectory()
     keys = list(_plain(s, 0.3, 2.0))
