@@ -124,7 +124,8 @@ def plot_ecdf(c_max_e, jax_max_e, l: float, path: pathlib.Path) -> pathlib.Path:
         xs, p = ecdf(np.asarray(x) / l)
         ax.step(xs, p, where="post", label=label)
     ax.axvline(1.0, color="r", ls="--", lw=0.8, label="barrier |e| = l")
-    ax.set_xlabel("max |e| / l over 10 s")
+    ax.set_xscale("log")
+    ax.set_xlabel("max |e| / l after the first second (the initial error decays within it)")
     ax.set_ylabel("fraction of draws")
     ax.set_title("±20 % on every plant parameter around the fitted actuator")
     ax.legend(loc="lower right", fontsize=8)
@@ -167,14 +168,15 @@ def main() -> None:
     c_rows = []
     for _ in tqdm(range(args.c_draws), desc="C in the loop", unit="draw"):
         r = sil.run_sil(perturbed(config, rng, 0.2), "float64", controller=built)
-        c_rows.append(dict(max_abs_e=r.max_abs_e, barrier_held=r.barrier_held,
-                           worst_ratio=r.worst_ratio))  # fmt: skip
+        c_rows.append(dict(max_abs_e=r.max_abs_e, max_abs_e_after_1s=r.max_abs_e_after_1s,
+                           barrier_held=r.barrier_held, worst_ratio=r.worst_ratio))  # fmt: skip
     spec = pj.SweepSpec(pj.ScenarioDistribution(plant=pj.PlantUncertainty(relative=0.2)),
                         draws=args.jax_draws, seed=args.seed)  # fmt: skip
     sweep = pj.run_sweep(spec, config.params, config.scenario, s)
-    jax_max_e = np.asarray(sweep.columns["max_abs_e"], float)
+    # after the first second: before it, every draw's max|e| is the initial error e(0)
+    jax_max_e = np.asarray(sweep.columns["max_abs_e_after_1s"], float)
     l = float(config.params.controller.l)
-    figures.append(plot_ecdf([r["max_abs_e"] for r in c_rows], jax_max_e, l,
+    figures.append(plot_ecdf([r["max_abs_e_after_1s"] for r in c_rows], jax_max_e, l,
                              out / "sweep_ecdf.png"))  # fmt: skip
 
     # the figures the README reports
@@ -190,7 +192,9 @@ def main() -> None:
         float32_vs_float64_max_dev_e=float(np.max(np.abs(res32.e - res.e))),
         sweep=dict(
             relative=0.2, seed=args.seed,
-            c_draws=len(c_rows),
+            c_draws=len(c_rows), c_rows=c_rows,
+            jax_max_abs_e_after_1s_quantiles=dict(zip(("50", "90", "99", "100"), np.quantile(
+                jax_max_e, [0.5, 0.9, 0.99, 1.0]).tolist(), strict=True)),
             c_barrier_held=float(np.mean([r["barrier_held"] for r in c_rows])),
             c_worst_ratio=float(max(r["worst_ratio"] for r in c_rows)),
             jax_draws=int(jax_max_e.size),
