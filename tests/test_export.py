@@ -20,18 +20,16 @@ reported, not bounded (the feedback lets it grow). Euler where the integrator do
 import contextlib
 import io
 import json
-import os
 import pathlib
 import re
 import shutil
-import signal
 import subprocess
 import sys
-import time
 
 import numpy as np
 import pytest
 import tomli_w
+from test_output_safety import _interrupt_when
 
 from piezojax import cli
 from piezojax.config.common import read_toml
@@ -408,20 +406,7 @@ def test_ctrl_c_exits_130_and_leaves_nothing(tmp_path):
     DIR and no staging directory left."""
     src = write_config(tmp_path / "held.toml", held_raw())
     cmd = [sys.executable, "-m", "piezojax", "export", str(src), "--out", "out"]
-    proc = subprocess.Popen(cmd, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True, env=dict(os.environ, PYTHONUNBUFFERED="1"))  # fmt: skip
-    t0 = time.monotonic()
-    try:
-        while not list(tmp_path.glob(".out.*.partial")):
-            assert proc.poll() is None, proc.communicate()
-            assert time.monotonic() - t0 < 120
-            time.sleep(0.01)
-        proc.send_signal(signal.SIGINT)
-        _, err = proc.communicate(timeout=30)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.communicate()
-    assert proc.returncode == 130, err
+    rc, err = _interrupt_when(cmd, tmp_path, lambda: bool(list(tmp_path.glob(".out.*.partial"))))
+    assert rc == 130, err
     assert err.strip().splitlines() == ["piezojax: error: interrupted"], err
     assert sorted(p.name for p in tmp_path.iterdir()) == ["held.toml"]
