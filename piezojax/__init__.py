@@ -2,6 +2,8 @@
 pressing on a deformable object, under a nonlinear observer and a barrier-Lyapunov saturated force
 controller (Flores & Rakotondrabe, IEEE L-CSS 2023). The public API is listed in ``__all__``."""
 
+import piezojax._clock  # noqa: F401  (first: the import-time origin of run.timings)
+from piezojax._xla.cache import enable_compile_cache
 from piezojax._xla.flags import use_small_loops
 from piezojax.config.compare import CompareSpec, load_compare_config
 from piezojax.config.fit import load_fit_config
@@ -137,6 +139,7 @@ __all__ = [
     "control_law",
     "draw_batch",
     "draw_set",
+    "enable_compile_cache",
     "error_eigenvalues",
     "fit",
     "force_coefficients",

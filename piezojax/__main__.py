@@ -1,5 +1,5 @@
 """``python -m piezojax``: the same as the ``piezojax`` console script."""
 
-from piezojax.cli.app import main
+from piezojax.cli.app import console
 
-raise SystemExit(main())
+console()

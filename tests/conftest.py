@@ -47,6 +47,8 @@ def pytest_configure(config):
     # lowest version that pyproject.toml admits would refuse it on the command line)
     config.option.loadscopereorder = False
     if os.environ.get("PIEZOJAX_TEST_XLA_CACHE", "1") == "0":
+        # nor the CLI's own default cache (~/.cache/piezojax) in the subprocesses
+        os.environ.setdefault("PIEZOJAX_NO_COMPILE_CACHE", "1")
         return
     if not hasattr(config, "workerinput"):
         config.piezojax_xla_cache = tempfile.mkdtemp(prefix="piezojax-test-xla-cache-")
@@ -71,6 +73,7 @@ def pytest_unconfigure(config):
 LONGEST_FIRST = (
     "test_identify", "test_hysteresis_models", "test_tune", "test_cli", "test_drive_plants",
     "test_export", "test_sweep", "test_export_emit", "test_digital", "test_fit_plant",
+    "test_fit_plant_studies", "test_compile_cache",
     "test_hostile_identify", "test_output_safety", "test_scenarios", "test_delay",
     "test_nonsmooth", "test_plots", "test_metrics", "test_api", "test_signals",
     "test_identify_cli", "test_gauges", "test_reproduction", "test_docs", "test_hostile_sizes",
@@ -113,3 +116,15 @@ def x64_disabled():
         yield
     finally:
         jax.config.update("jax_enable_x64", previous)
+
+
+@pytest.fixture(autouse=True)
+def _no_program_store_after_a_cli_test():
+    """A CLI command run in this process (``main([...])``) turns on the persistent cache's store
+    of exported programs (``piezojax._xla.cache``) for the process, as a command does; the next
+    test starts without it, so that library tests see the library's own behaviour."""
+    yield
+    from piezojax._xla import cache
+
+    cache._executables = None
+    cache._loaded.clear()

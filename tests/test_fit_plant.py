@@ -23,7 +23,7 @@ from rounding import rounding_atol
 
 from piezojax import cli
 from piezojax.config.common import ConfigError
-from piezojax.config.simulation import load_config, parse_config, require_classical
+from piezojax.config.simulation import load_config, parse_config
 from piezojax.config.tune import tuned_config
 from piezojax.identify.loop_form import displacement_from_physical
 from piezojax.identify.model import Model
@@ -352,8 +352,8 @@ def test_other_keys_beside_a_fit_are_refused(tmp_path, force_fit):
 
 def test_a_plant_the_observer_cannot_assume_needs_a_model(tmp_path, force_fit):
     """A drive or generalized plant is no model for the observer and controller: without
-    [model] (or with [model] fit = such a fit) the error says what to give; sweeps, tuning and
-    attacks, which draw around the nine classical parameters, refuse it as their plant."""
+    [model] (or with [model] fit = such a fit) the error says what to give (as a plant, sweeps,
+    tuning and attacks take it: tests/test_fit_plant_studies.py)."""
     write_fit(tmp_path / "fit.json", force_fit, "displacement_creep", _full("displacement_creep"))
     refused(displacement_config(tmp_path, "displacement_creep", 0.0, model=""),
             "without a [model] section", "CreepPlantParams", "'displacement_creep'",
@@ -363,9 +363,6 @@ def test_a_plant_the_observer_cannot_assume_needs_a_model(tmp_path, force_fit):
             "CreepPlantParams")  # fmt: skip
     refused(displacement_config(tmp_path, "displacement_creep", 0.0, model="A = 0.3"),
             "[model] without 'set' or 'fit'", "CreepPlantParams")  # fmt: skip
-    cfg = load_config(displacement_config(tmp_path, "displacement_creep", 0.0))
-    with pytest.raises(ConfigError, match="a sweep config needs a classical plant"):
-        require_classical(cfg, "a sweep config")
 
 
 def test_cli_prints_one_line_and_exits_nonzero(tmp_path, force_fit):

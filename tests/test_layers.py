@@ -21,7 +21,7 @@ ALLOWED = {
     "gradients": {"_xla"},
     "_xla": set(),
     "identify": {"models", "sim"},
-    "studies": {"models", "sim", "gradients", "limits"},
+    "studies": {"models", "sim", "gradients", "_xla", "limits"},
     "config": {"models", "sim", "gradients", "identify", "studies", "limits"},
     "plots": {"io"},
     "cli": {
@@ -36,12 +36,14 @@ ALLOWED = {
         "io",
         "limits",
         "export",
+        "_clock",
     },  # fmt: skip
     "io": set(),
     "limits": set(),
     "export": {"models", "sim", "_xla"},
     "_pytree": set(),
-    "__init__": {"models", "sim", "gradients", "_xla", "identify", "studies", "config"},
+    "_clock": set(),
+    "__init__": {"models", "sim", "gradients", "_xla", "identify", "studies", "config", "_clock"},
     "__main__": {"cli"},
 }
 #: Beyond their layer: the model comparison fits a list of fit configurations and saves its table

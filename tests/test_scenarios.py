@@ -146,10 +146,11 @@ def test_initial_error_range(base):
 
 def test_mixed_family_uses_each_family_by_weight(mixed):
     dist = mixed.scenario.disturbance
-    n_sines = DisturbanceFamily().n_sines
     paper = np.asarray(dist.cos_amp) != 0
-    sines = np.any(np.asarray(dist.sine_amp[:, :n_sines]) != 0, axis=1)
-    noise = np.any(np.asarray(dist.sine_amp[:, n_sines:]) != 0, axis=1)
+    sines = np.any(np.asarray(dist.sine_amp) != 0, axis=1)
+    noise = np.any(np.asarray(dist.noise_cos) != 0, axis=1) | np.any(
+        np.asarray(dist.noise_sin) != 0, axis=1
+    )
     pulses = np.any(np.asarray(dist.pulse_amp[:, 2:]) != 0, axis=1)
     assert not noise.any()  # weight 0
     assert np.all(paper.astype(int) + sines + pulses == 1)  # exactly one family each
@@ -162,7 +163,9 @@ def test_band_limited_noise_has_its_std_and_band(base):
     fam = DisturbanceFamily("noise", noise_std=2.0, noise_cutoff=5.0, n_noise=32)
     d = draw_batch(5, jnp.arange(200), ScenarioDistribution(fam), params, scenario, 10.0)
     dist = d.scenario.disturbance
-    assert float(jnp.max(dist.sine_omega)) <= 5.0 + 1e-12
+    assert dist.noise_cos.shape == dist.noise_sin.shape == (200, 32)
+    nu = np.asarray(dist.noise_omega())  # the harmonics k 5/32, k = 1..32
+    assert nu.shape == (32,) and float(nu.max()) <= 5.0 + 1e-12 and float(nu.min()) > 0
     t = jnp.linspace(0, 10, 501)
     x = np.asarray(jax.jit(jax.vmap(lambda s: s.value(t)))(dist))
     assert abs(x.std() - 2.0) < 0.15  # 200 x 32 Gaussian components: sd of the estimate ~2 %

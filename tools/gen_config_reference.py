@@ -191,7 +191,7 @@ MEANING: dict[str, dict[str, str]] = {
         "uncertainty": "r: each parameter in `names` times 1 + r U(−1, 1) (0.2 = ±20 %)",
         "sets": "Table I sets drawn uniformly (empty: the configured plant)",
         "source": '`"table"` or `"file"` values for `sets`',
-        "names": "the physical parameters that are perturbed",
+        "names": "the physical parameters that are perturbed (a fit's own plant: its own parameters, default all of them)",
         "model_follows_set": "observer and controller assume the drawn set (the Figure 7 "
         "way) instead of the configured model",
     },
@@ -802,6 +802,12 @@ def cli_sections() -> list[str]:
         f"fit did not converge), {cli_common.EXIT_USAGE} bad input (one line `piezojax: error: ...` "
         f"saying what is wrong and how to fix it), {cli_common.EXIT_INTERRUPTED} interrupted (Ctrl-C; "
         "no `--out` is left behind).",
+        "",
+        "Every command also takes `--no-compile-cache`: "
+        + cli_common.NO_COMPILE_CACHE.kwargs["help"]
+        .replace("$", "`$", 1)
+        .replace("piezojax or", "piezojax` or", 1)
+        + " ([performance](performance.md#reruns-the-compilation-cache)).",
         "",
     ]
     for name, sub in cli_common.SUBCOMMANDS.items():

@@ -1,7 +1,8 @@
 """Private: compiler-specific machinery and every use of JAX's internals.
 
 What lives here: the fusion barrier with its batching, JVP and transpose rules (``barrier``),
-XLA:CPU's small-loop flags (``flags``), and thin wrappers for the internals the gradient code
+XLA:CPU's small-loop flags (``flags``), the persistent compilation cache and its store of
+exported programs (``cache``), and thin wrappers for the internals the gradient code
 needs (``internals``: tracers, jaxprs, dead-code elimination). Nothing outside this package
 imports ``jax.interpreters``, ``jax.extend``, ``jax._src`` or ``jax.core``; the physics modules
 (``piezojax.models``, ``piezojax.sim.loop``) import nothing from here.

@@ -22,6 +22,7 @@ import signal
 import sys
 import threading
 from collections.abc import Sequence
+from typing import NoReturn
 
 from piezojax import __version__
 from piezojax._xla.flags import use_small_loops
@@ -49,10 +50,13 @@ from piezojax.cli.common import (
     EXIT_DIVERGED,
     EXIT_INTERRUPTED,
     EXIT_USAGE,
+    NO_COMPILE_CACHE,
     PROG,
     SUBCOMMANDS,
     error,
     reported_warnings,
+    start_compile_cache,
+    warm_up_figures,
 )
 from piezojax.config.common import ConfigError
 from piezojax.io import OutputExistsError, discard_all, remove_recreated
@@ -79,7 +83,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     for cmd in SUBCOMMANDS.values():
         p = sub.add_parser(cmd.name, help=cmd.help, description=cmd.run.__doc__ or cmd.help)
-        for a in cmd.arguments:
+        for a in (*cmd.arguments, NO_COMPILE_CACHE):
             p.add_argument(*a.flags, **a.kwargs)
         p.set_defaults(_run=cmd.run)
     return parser
@@ -90,6 +94,8 @@ def _run(args: argparse.Namespace) -> int:
     a staged output directory that was not committed is discarded."""
     try:
         with reported_warnings():
+            start_compile_cache(args)
+            warm_up_figures(args)
             return args._run(args)
     except SimulationDiverged as err:
         error(err)
@@ -162,3 +168,19 @@ def main(argv: Sequence[str] | None = None) -> int:
     if failure:
         raise failure[0]
     return result[0]
+
+
+def console(argv: Sequence[str] | None = None) -> NoReturn:
+    """The ``piezojax`` script and ``python -m piezojax``: ``main``, then end the process at once
+    with its exit code, stdout and stderr flushed. Every output file is complete and closed by
+    then (``piezojax.io``); what is skipped is the interpreter's teardown of JAX's backend, a
+    few tenths of a second per command. A ``--distributed`` run exits normally, so that its
+    client leaves the coordination service in order."""
+    code = main(argv)
+    args = sys.argv[1:] if argv is None else list(argv)
+    if "--distributed" in args:
+        raise SystemExit(code)
+    for stream in (sys.stdout, sys.stderr):
+        with contextlib.suppress(Exception):
+            stream.flush()
+    os._exit(code)

@@ -9,6 +9,7 @@ import contextlib
 import dataclasses
 import pathlib
 import sys
+import threading
 import tomllib
 import warnings
 from collections.abc import Callable, Iterator
@@ -17,6 +18,9 @@ from typing import Any
 import jax
 
 from piezojax import __version__
+from piezojax._xla import cache as compile_cache
+from piezojax._xla.cache import CACHE_WARNING, ENV_DIR, ENV_DISABLE
+from piezojax.cli.timing import Timings
 from piezojax.config.common import ConfigError
 from piezojax.config.simulation import Config, load_config
 from piezojax.io import OutputDir, closing, write_bytes
@@ -85,6 +89,12 @@ FORCE = arg("--force", action="store_true",
             help="replace an existing output directory that piezojax wrote (never another "
             "directory, the current one or one that holds an input)")  # fmt: skip
 NO_PROGRESS = arg("--no-progress", action="store_true", help="no progress bar")
+NO_FIGURES = arg("--no-figures", action="store_true",
+                 help="write no PNG figures (the data files and the summary are the same)")  # fmt: skip
+NO_COMPILE_CACHE = arg("--no-compile-cache", action="store_true",
+                       help=f"do not use the persistent compilation cache (default: on, in "
+                       f"$XDG_CACHE_HOME/piezojax or ~/.cache/piezojax; {ENV_DIR}=DIR moves it, "
+                       f"{ENV_DISABLE}=1 turns it off like this flag)")  # fmt: skip
 
 
 def error(message: str) -> None:
@@ -114,14 +124,58 @@ def reported_warnings() -> Iterator[None]:
 
     def show(message, category, filename, lineno, file=None, line=None) -> None:
         text = _one_line(str(message))
-        if text not in seen:
-            seen.add(text)
+        key = text
+        if CACHE_WARNING.search(text):  # JAX's, one per entry: one line for all of them
+            key = "compilation cache"
+            text = (f"the compilation cache failed ({text[:240]}); the run goes on, compiling "
+                    "what it could not load (further cache messages are not shown; "
+                    "--no-compile-cache turns the cache off)")  # fmt: skip
+        if key not in seen:
+            seen.add(key)
             warn(text)
 
     with warnings.catch_warnings():
         warnings.simplefilter("always")
         warnings.showwarning = show
         yield
+
+
+def timings(args: argparse.Namespace) -> Timings:
+    """The command's ``Timings`` (made by ``start_compile_cache``; a new one where a caller ran
+    a subcommand's function directly)."""
+    t = getattr(args, "_timings", None)
+    if t is None:
+        t = args._timings = Timings()
+    return t
+
+
+def warm_up_figures(args: argparse.Namespace) -> None:
+    """For a command that will draw (it has ``--no-figures`` and was not given it): import
+    matplotlib and draw a throwaway figure in a daemon thread, while the main thread parses
+    and compiles (much of which runs outside the GIL), so that the first real figure does not
+    pay those fixed costs. Failures are left to the real figures to report."""
+    if getattr(args, "no_figures", True):
+        return
+
+    def work() -> None:
+        with contextlib.suppress(Exception):
+            from piezojax.plots import render
+
+            render.warm_up()
+
+    threading.Thread(target=work, name=f"{PROG}-figures-warm-up", daemon=True).start()
+
+
+def start_compile_cache(args: argparse.Namespace) -> None:
+    """Before the command's first computation: start its ``Timings`` and turn the persistent
+    compilation cache on (``piezojax._xla.cache``) unless ``--no-compile-cache`` or
+    ``PIEZOJAX_NO_COMPILE_CACHE`` says not to; an unwritable directory warns once."""
+    timings(args)
+    if getattr(args, "no_compile_cache", False) or compile_cache.disabled_by_env():
+        if compile_cache.cache_dir() is not None:  # an earlier command of this process set it
+            compile_cache.disable_compile_cache()
+    else:
+        compile_cache.enable_compile_cache()
 
 
 def peek_dtype(path: pathlib.Path) -> str:

@@ -21,7 +21,7 @@ import pathlib
 import jax
 
 from piezojax import __version__
-from piezojax.cli.common import EXIT_OK, FORCE, OUT, arg, output_dir, path_arg, subcommand
+from piezojax.cli.common import EXIT_OK, FORCE, OUT, arg, output_dir, path_arg, subcommand, timings
 from piezojax.config.compare import load_compare_config
 from piezojax.config.fit import peek_fit_dtype
 from piezojax.identify.compare import compare_models, save_comparison, table_markdown
@@ -38,27 +38,33 @@ def run_compare(args: argparse.Namespace) -> int:
     """Fit every model of CONFIG.toml (a compare file, or a list of fit configurations) on the
     same record and split, and write DIR/compare.json, DIR/compare.csv, DIR/compare.md (train
     and held-out NRMSE, free parameters, AIC, BIC, wall time) and DIR/loops.png."""
-    for p in args.configs:
-        if not pathlib.Path(p).is_file():
-            raise FileNotFoundError(2, "No such file or directory", str(p))
-    spec = load_compare_config(args.configs)
-    if any(peek_fit_dtype(e.path) == "float64" for e in spec.entries if e.path):
-        if not jax.config.jax_enable_x64:
-            jax.config.update("jax_enable_x64", True)
-    if args.data is not None:
-        spec = dataclasses.replace(spec, data=args.data)
-    record = spec.entries[0].config.record(spec.data, window=False)
-    staged = output_dir(
-        args,
-        *args.configs,
-        spec.data or spec.entries[0].config.data.file,
-        *(e.path for e in spec.entries),
-    )
-    result = compare_models(spec, record)
+    clock = timings(args)
+    with clock.phase("parse"):
+        for p in args.configs:
+            if not pathlib.Path(p).is_file():
+                raise FileNotFoundError(2, "No such file or directory", str(p))
+        spec = load_compare_config(args.configs)
+        if any(peek_fit_dtype(e.path) == "float64" for e in spec.entries if e.path):
+            if not jax.config.jax_enable_x64:
+                jax.config.update("jax_enable_x64", True)
+        if args.data is not None:
+            spec = dataclasses.replace(spec, data=args.data)
+        record = spec.entries[0].config.record(spec.data, window=False)
+        staged = output_dir(
+            args,
+            *args.configs,
+            spec.data or spec.entries[0].config.data.file,
+            *(e.path for e in spec.entries),
+        )
+    with clock.phase("compute"):
+        result = compare_models(spec, record)
     out = staged.path
     extra = dict(configs=[str(p) for p in args.configs], data=str(spec.data or
                  spec.entries[0].config.data.file), piezojax_version=__version__,
                  jax_version=jax.__version__)  # fmt: skip
+    # the files and loops.png are written together after the timings are taken (write and
+    # figures are not in them)
+    extra["run"] = clock.record({})
     figs = save_comparison(result, out, extra)
     out = staged.commit()
     print(table_markdown(result), end="")

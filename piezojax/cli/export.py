@@ -27,6 +27,7 @@ from piezojax.cli.common import (
     output_dir,
     read_raw,
     subcommand,
+    timings,
 )
 from piezojax.io import write_json, write_text
 
@@ -47,20 +48,24 @@ def run_export(args: argparse.Namespace) -> int:
     from piezojax.config.simulation import parse_config
     from piezojax.export.controller import check_exportable, export_controller
 
-    if not jax.config.jax_enable_x64:  # the tolerances are derived in float64, whatever dtype
-        jax.config.update("jax_enable_x64", True)
-    raw, source = read_raw(args.config)
-    config = parse_config(raw, args.config.resolve().parent)
-    check_exportable(config)
-    staged = output_dir(args, args.config)
+    clock = timings(args)
+    with clock.phase("parse"):
+        if not jax.config.jax_enable_x64:  # the tolerances are derived in float64, whatever dtype
+            jax.config.update("jax_enable_x64", True)
+        raw, source = read_raw(args.config)
+        config = parse_config(raw, args.config.resolve().parent)
+        check_exportable(config)
+        staged = output_dir(args, args.config)
     start = time.perf_counter()
-    exp = export_controller(config, args.precision, config_path=str(args.config),
-                            config_sha256=hashlib.sha256(source).hexdigest())  # fmt: skip
+    with clock.phase("compute"):
+        exp = export_controller(config, args.precision, config_path=str(args.config),
+                                config_sha256=hashlib.sha256(source).hexdigest())  # fmt: skip
     out = staged.path
-    for name, text in exp.files.items():
-        write_text(out / name, text)
-    write_json(out / "export.json", exp.info)
-    copy_config(out, source)
+    with clock.phase("write"):
+        for name, text in exp.files.items():
+            write_text(out / name, text)
+        copy_config(out, source)
+    write_json(out / "export.json", dict(exp.info, run=clock.record(dict(exp.info.get("run", {})))))
     out = staged.commit()
     wall = time.perf_counter() - start
     c, vec = exp.controller, exp.info["test_vectors"]

@@ -31,12 +31,14 @@ from piezojax.cli.common import (
     CONFIG,
     EXIT_OK,
     FORCE,
+    NO_FIGURES,
     OUT,
     arg,
     error,
     output_dir,
     path_arg,
     subcommand,
+    timings,
 )
 from piezojax.config.common import ConfigError
 from piezojax.config.fit import load_fit_config, peek_fit_dtype
@@ -55,31 +57,33 @@ def _enable_x64(dtype: str) -> None:
         jax.config.update("jax_enable_x64", True)
 
 
-@subcommand("fit", "fit a model's parameters to a measured record", CONFIG, DATA, OUT, FORCE)
+@subcommand("fit", "fit a model's parameters to a measured record", CONFIG, DATA, OUT, FORCE,
+            NO_FIGURES)  # fmt: skip
 def run_fit(args: argparse.Namespace) -> int:
     """Fit the model described by CONFIG.toml to a record (``--data`` or the config's file) and
     write DIR/fit.json (parameters, error bars, correlation, rmse, nrmse, gauge, ...),
     DIR/prediction.csv, DIR/config.toml and the figures output.png, residual.png, loop.png.
     A fit that did not converge writes them too (fit.json has converged = false and the reason
     in message) and exits 1 with one error line."""
-    from piezojax.plots import fit as fit_plots
+    clock = timings(args)
+    with clock.phase("parse"):
+        _enable_x64(peek_fit_dtype(args.config))
+        cfg = load_fit_config(args.config)
+        source = pathlib.Path(args.config).read_bytes()
+        d = cfg.data
+        path = args.data or d.file
+        rec = cfg.record(path)
+        model_units = dict(time="s", input=cfg.model.input_unit, output=cfg.model.output_unit)
+        staged = output_dir(args, args.config, path)
 
-    _enable_x64(peek_fit_dtype(args.config))
-    cfg = load_fit_config(args.config)
-    source = pathlib.Path(args.config).read_bytes()
-    d = cfg.data
-    path = args.data or d.file
-    rec = cfg.record(path)
-    model_units = dict(time="s", input=cfg.model.input_unit, output=cfg.model.output_unit)
-    staged = output_dir(args, args.config, path)
-
-    with warnings.catch_warnings():
-        # non-convergence is reported below as the command's one error line, not as a warning
-        warnings.filterwarnings("ignore", message="the fit did not converge")
-        res = fit(cfg.model, [rec], cfg.specs, cfg.options)
-    o = cfg.options
-    y_sim = predict(cfg.model, res.scalar_params(), rec, method=o.method, substeps=o.substeps,
-                    sampling=o.sampling)  # fmt: skip
+    with clock.phase("compute"):
+        with warnings.catch_warnings():
+            # non-convergence is reported below as the command's one error line, not a warning
+            warnings.filterwarnings("ignore", message="the fit did not converge")
+            res = fit(cfg.model, [rec], cfg.specs, cfg.options)
+        o = cfg.options
+        y_sim = predict(cfg.model, res.scalar_params(), rec, method=o.method,
+                        substeps=o.substeps, sampling=o.sampling)  # fmt: skip
     mask = (rec.t - rec.t[0]) >= o.warmup
     settings = dict(
         model=cfg.model.name, method=o.method, substeps=o.substeps, sampling=o.sampling,
@@ -94,19 +98,26 @@ def run_fit(args: argparse.Namespace) -> int:
     summary.update(settings=settings, piezojax_version=__version__, jax_version=jax.__version__)
 
     out = staged.path
-    write_json(out / "fit.json", summary)
-    back = {r: 1.0 / unit_factor(d.units[r], model_units[r]) for r in model_units}
-    write_csv(out / "prediction.csv", {
-        d.time: rec.t * back["time"], d.input: rec.u * back["input"],
-        d.output: rec.y * back["output"], f"{d.output}_model": y_sim * back["output"],
-    })  # fmt: skip
-    write_bytes(out / "config.toml", source)
+    with clock.phase("write"):
+        back = {r: 1.0 / unit_factor(d.units[r], model_units[r]) for r in model_units}
+        write_csv(out / "prediction.csv", {
+            d.time: rec.t * back["time"], d.input: rec.u * back["input"],
+            d.output: rec.y * back["output"], f"{d.output}_model": y_sim * back["output"],
+        })  # fmt: skip
+        write_bytes(out / "config.toml", source)
     units = model_units
-    figs = fit_plots.plot_fit(
-        rec.t, rec.u, rec.y, y_sim, out, mask=mask, title=pathlib.Path(args.config).stem,
-        input_label=f"{cfg.model.input_name} [{units['input']}]",
-        output_label=f"{cfg.model.output_name} [{units['output']}]",
-    )  # fmt: skip
+    figs = []
+    if not args.no_figures:
+        with clock.phase("figures"):
+            from piezojax.plots import fit as fit_plots
+
+            figs = fit_plots.plot_fit(
+                rec.t, rec.u, rec.y, y_sim, out, mask=mask, title=pathlib.Path(args.config).stem,
+                input_label=f"{cfg.model.input_name} [{units['input']}]",
+                output_label=f"{cfg.model.output_name} [{units['output']}]",
+            )  # fmt: skip
+    summary["run"] = clock.record({})
+    write_json(out / "fit.json", summary)
     out = staged.commit()
 
     print(f"fitted model '{cfg.model.name}' to {path} ({rec.t.size} samples) in "

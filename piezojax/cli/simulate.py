@@ -14,7 +14,17 @@ import jax
 import numpy as np
 
 from piezojax import __version__
-from piezojax.cli.common import CONFIG, EXIT_OK, FORCE, OUT, load, output_dir, subcommand
+from piezojax.cli.common import (
+    CONFIG,
+    EXIT_OK,
+    FORCE,
+    NO_FIGURES,
+    OUT,
+    load,
+    output_dir,
+    subcommand,
+    timings,
+)
 from piezojax.io import write_bytes, write_csv, write_json
 from piezojax.sim.metrics import trajectory_metrics
 from piezojax.sim.run import simulate
@@ -29,28 +39,43 @@ def _scalar(x) -> Any:
 # Subcommands
 
 
-@subcommand("simulate", "simulate one closed-loop run from a TOML config", CONFIG, OUT, FORCE)
+@subcommand("simulate", "simulate one closed-loop run from a TOML config", CONFIG, OUT, FORCE,
+            NO_FIGURES)  # fmt: skip
 def run_simulate(args: argparse.Namespace) -> int:
     """Simulate the closed loop described by CONFIG.toml and write into DIR: trajectory.csv
     (every signal, t first), metrics.json (figures of merit and a run block), config.toml (a
     verbatim copy of the input) and PNG figures."""
-    from piezojax.plots import (
-        simulation as plots,  # matplotlib is imported only by the subcommands that draw
-    )
-
-    config = load(args.config)
-    source = pathlib.Path(args.config).read_bytes()  # copied verbatim into DIR/config.toml
-    staged = output_dir(args, args.config)
+    clock = timings(args)
+    with clock.phase("parse"):
+        config = load(args.config)
+        source = pathlib.Path(args.config).read_bytes()  # copied verbatim into DIR/config.toml
+        staged = output_dir(args, args.config)
     s = config.settings
-    start = time.perf_counter()
-    traj = simulate(config.params, config.scenario, s, gradient=config.gradient)
-    signals = {k: np.asarray(traj.signals[k]) for k in SIGNAL_NAMES if k in traj.signals}
-    wall = time.perf_counter() - start
-    ctl = config.params.controller
-    metrics = {k: _scalar(v) for k, v in trajectory_metrics(traj, ctl.l).items()}
+    with clock.phase("compute"):
+        start = time.perf_counter()
+        traj = simulate(config.params, config.scenario, s, gradient=config.gradient)
+        signals = {k: np.asarray(traj.signals[k]) for k in SIGNAL_NAMES if k in traj.signals}
+        wall = time.perf_counter() - start
+        ctl = config.params.controller
+        # one program instead of a dozen eager operations (each compiled on its own)
+        metrics = jax.jit(trajectory_metrics)(traj, ctl.l)
+        metrics = {k: _scalar(v) for k, v in metrics.items()}
 
     out = staged.path
-    write_csv(out / "trajectory.csv", signals)
+    with clock.phase("write"):
+        write_csv(out / "trajectory.csv", signals)
+        write_bytes(out / "config.toml", source)
+    figures = []
+    if not args.no_figures:
+        with clock.phase("figures"):
+            # matplotlib is imported only by the subcommands that draw
+            from piezojax.plots import simulation as plots
+
+            figures = plots.plot_simulation(
+                signals, out, l=float(ctl.l), M1=float(ctl.M1), M2=float(ctl.M2),
+                title=f"{pathlib.Path(args.config).stem}: {ctl.kind}, {s.mode} mode, "
+                f"{s.method}, dt = {s.dt:g} s",
+            )  # fmt: skip
     run = dict(
         command="simulate", config=str(args.config), mode=s.mode, method=s.method, dt=s.dt,
         Ts=s.period, t_end=s.t_end, dtype=config.dtype, controller=ctl.kind,
@@ -59,13 +84,7 @@ def run_simulate(args: argparse.Namespace) -> int:
     )  # fmt: skip
     if config.fits:  # the fit files of [plant]/[model] fit: path, sha256, model, gauges
         run["fits"] = config.fits
-    write_json(out / "metrics.json", dict(metrics, run=run))
-    write_bytes(out / "config.toml", source)
-    figures = plots.plot_simulation(
-        signals, out, l=float(ctl.l), M1=float(ctl.M1), M2=float(ctl.M2),
-        title=f"{pathlib.Path(args.config).stem}: {ctl.kind}, {s.mode} mode, {s.method}, "
-        f"dt = {s.dt:g} s",
-    )  # fmt: skip
+    write_json(out / "metrics.json", dict(metrics, run=clock.record(run)))
     out = staged.commit()
 
     held = "yes" if metrics["barrier_held"] else (

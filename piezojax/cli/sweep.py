@@ -27,6 +27,7 @@ from piezojax.cli.common import (
     CONFIG,
     EXIT_OK,
     FORCE,
+    NO_FIGURES,
     NO_PROGRESS,
     OUT,
     arg,
@@ -34,6 +35,7 @@ from piezojax.cli.common import (
     output_dir,
     read_raw,
     subcommand,
+    timings,
 )
 from piezojax.config.common import ConfigError
 from piezojax.io import write_csv, write_json
@@ -81,7 +83,7 @@ def _initialize_distributed(args: argparse.Namespace) -> None:
 
 
 @subcommand("sweep", "Monte Carlo / grid robustness sweep from a TOML config", CONFIG, OUT,
-            FORCE, LIMIT, NO_PROGRESS, DISTRIBUTED, COORDINATOR, NUM_PROCESSES,
+            FORCE, LIMIT, NO_PROGRESS, NO_FIGURES, DISTRIBUTED, COORDINATOR, NUM_PROCESSES,
             PROCESS_ID)  # fmt: skip
 def run_sweep_command(args: argparse.Namespace) -> int:
     """Run the sweep described by CONFIG.toml (a simulate config plus a [sweep] section) and
@@ -89,27 +91,22 @@ def run_sweep_command(args: argparse.Namespace) -> int:
     held, quantiles of max|e| and iae, failing scenarios, throughput), config.toml (verbatim)
     and PNG figures (probability map, histograms, worst trajectories)."""
     from piezojax.config.sweep import parse_sweep_config
-    from piezojax.plots import sweep as sweep_plots
-    from piezojax.sim.run import simulate
-    from piezojax.studies.sweep import (
-        probability_map,
-        reproduce,
-        run_sweep,
-        summarize,
-        with_max_delay,
-    )
+    from piezojax.studies.sweep import run_sweep, summarize
 
+    clock = timings(args)
     _initialize_distributed(args)  # first: parsing the config starts JAX's backend
-    raw, source = read_raw(args.config)
-    config, spec = parse_sweep_config(raw, args.config.resolve().parent)
-    if args.limit is not None and args.limit < 1:
-        raise ConfigError(f"--limit must be >= 1, got {args.limit}")
-    writer = jax.process_index() == 0
-    staged = output_dir(args, args.config) if writer else None
+    with clock.phase("parse"):
+        raw, source = read_raw(args.config)
+        config, spec = parse_sweep_config(raw, args.config.resolve().parent)
+        if args.limit is not None and args.limit < 1:
+            raise ConfigError(f"--limit must be >= 1, got {args.limit}")
+        writer = jax.process_index() == 0
+        staged = output_dir(args, args.config) if writer else None
     s = config.settings
     progress = not args.no_progress and sys.stderr.isatty()
-    result = run_sweep(spec, config.params, config.scenario, s, progress=progress,
-                       limit=args.limit)  # fmt: skip
+    with clock.phase("compute"):
+        result = run_sweep(spec, config.params, config.scenario, s, progress=progress,
+                           limit=args.limit)  # fmt: skip
     if not writer:  # every process computed its shards; process 0 gathered and writes
         return EXIT_OK
     summary = summarize(result)
@@ -119,26 +116,14 @@ def run_sweep_command(args: argparse.Namespace) -> int:
     if config.fits:  # the fit files of [plant]/[model] fit: path, sha256, model, gauges
         summary["run"]["fits"] = config.fits
     out = staged.path
-    cols = {k: np.asarray(v, dtype=float) for k, v in result.columns.items()}
-    write_csv(out / "sweep.csv", cols, precision=12)
-    write_json(out / "summary.json", summary)
-    copy_config(out, source)
-
-    l = float(config.params.controller.l)
-    sweep_plots.plot_probability_map(probability_map(result), spec.axes, out / "p_barrier.png",
-                                     title=f"{pathlib.Path(args.config).stem}: P(|e| < l held), "
-                                     f"{spec.draws} draws per cell")  # fmt: skip
-    sweep_plots.plot_histograms(result.columns, l, out / "histograms.png")
-    worst = np.argsort(-np.nan_to_num(result.columns["max_abs_e"], nan=np.inf))[:4]
-    trajs = []
-    for i in worst:
-        d, noise = reproduce(spec, config.params, config.scenario, s, int(i))
-        tr = simulate(d.params, d.scenario,
-                      with_max_delay(s, spec).replace(save=("t", "e", "delta")), noise,
-                      check=False, delay=int(d.delay))  # fmt: skip
-        trajs.append((f"#{int(i)}: max|e| = {result.columns['max_abs_e'][i]:.3g}",
-                      {k: np.asarray(v) for k, v in tr.signals.items()}))  # fmt: skip
-    sweep_plots.plot_worst_trajectories(trajs, l, out / "worst.png")
+    with clock.phase("write"):
+        cols = {k: np.asarray(v, dtype=float) for k, v in result.columns.items()}
+        write_csv(out / "sweep.csv", cols, precision=12)
+        copy_config(out, source)
+    figures = [] if args.no_figures else ["p_barrier.png", "histograms.png", "worst.png"]
+    if figures:
+        _sweep_figures(args, config, spec, result, out, clock)
+    write_json(out / "summary.json", dict(summary, run=clock.record(summary["run"])))
     out = staged.commit()
 
     o, run = summary["overall"], summary["run"]
@@ -150,8 +135,31 @@ def run_sweep_command(args: argparse.Namespace) -> int:
     print(f"  P(|e| < l held) = {o['p_barrier_held']:.4f} (95% CI {lo:.4f}-{hi:.4f}), "
           f"max|e| median {o['max_abs_e']['q50']:.4g}, q99 {o['max_abs_e']['q99']:.4g}, "
           f"max {o['max_abs_e']['max']:.4g} mN; {o['n_nonfinite']} non-finite")  # fmt: skip
-    print(f"  wrote sweep.csv, summary.json, config.toml and 3 figures to {out}")
+    print(f"  wrote sweep.csv, summary.json, config.toml and {len(figures)} figures to {out}")
     return EXIT_OK
+
+
+def _sweep_figures(args, config, spec, result, out, clock) -> None:
+    """The probability map, the histograms and the four worst scenarios' trajectories
+    (simulated again from their indices: ``compute``)."""
+    from piezojax.studies.sweep import probability_map, replay
+
+    s = config.settings
+    l = float(config.params.controller.l)
+    with clock.phase("compute"):
+        worst = np.argsort(-np.nan_to_num(result.columns["max_abs_e"], nan=np.inf))[:4]
+        sig = replay(spec, config.params, config.scenario, s, worst)
+        trajs = [(f"#{int(i)}: max|e| = {result.columns['max_abs_e'][i]:.3g}",
+                  {k: v[j] for k, v in sig.items()}) for j, i in enumerate(worst)]  # fmt: skip
+    with clock.phase("figures"):
+        from piezojax.plots import sweep as sweep_plots
+
+        sweep_plots.plot_probability_map(probability_map(result), spec.axes,
+                                         out / "p_barrier.png",
+                                         title=f"{pathlib.Path(args.config).stem}: "
+                                         f"P(|e| < l held), {spec.draws} draws per cell")  # fmt: skip
+        sweep_plots.plot_histograms(result.columns, l, out / "histograms.png")
+        sweep_plots.plot_worst_trajectories(trajs, l, out / "worst.png")
 
 
 def _attack_line(r: dict, method: str) -> str:
@@ -162,7 +170,8 @@ def _attack_line(r: dict, method: str) -> str:
 
 
 @subcommand("attack", "worst-case disturbance search by gradient ascent, with bisection on the "
-            "bound and a random-search comparison", CONFIG, OUT, FORCE, NO_PROGRESS)  # fmt: skip
+            "bound and a random-search comparison", CONFIG, OUT, FORCE, NO_PROGRESS,
+            NO_FIGURES)  # fmt: skip
 def run_attack_command(args: argparse.Namespace) -> int:
     """Search the disturbance (a bounded piecewise-linear spline) that maximises a smooth maximum
     of |e|/l through the closed loop of CONFIG.toml (a simulate config plus an [attack] section),
@@ -170,12 +179,13 @@ def run_attack_command(args: argparse.Namespace) -> int:
     random disturbances, and write into DIR: attack.json, worst_disturbance.csv (the worst
     trajectory found), config.toml (verbatim) and PNG figures."""
     from piezojax.config.attack import parse_attack_config
-    from piezojax.plots import sweep as sweep_plots
     from piezojax.studies.attack import bisect, gradient_attack, random_search, simulate_knots
 
-    raw, source = read_raw(args.config)
-    config, spec, do_random = parse_attack_config(raw, args.config.resolve().parent)
-    staged = output_dir(args, args.config)
+    clock = timings(args)
+    with clock.phase("parse"):
+        raw, source = read_raw(args.config)
+        config, spec, do_random = parse_attack_config(raw, args.config.resolve().parent)
+        staged = output_dir(args, args.config)
     p, sc, s = config.params, config.scenario, config.settings
     budget = spec.starts * spec.iterations
 
@@ -185,10 +195,13 @@ def run_attack_command(args: argparse.Namespace) -> int:
     print(f"attack on {args.config}: {spec.starts} starts x {spec.iterations} iterations per "
           f"bound, t_end = {s.t_end:g} s, knots every {spec.spacing:g} s")  # fmt: skip
     grad = config.gradient
-    res_a = bisect(lambda b: gradient_attack(p, sc, s, spec, b, gradient=grad), spec, log("attack"))
-    res_r = None
-    if do_random:
-        res_r = bisect(lambda b: random_search(p, sc, s, spec, b, budget), spec, log("random"))
+    with clock.phase("compute"):
+        res_a = bisect(lambda b: gradient_attack(p, sc, s, spec, b, gradient=grad), spec,
+                       log("attack"))  # fmt: skip
+        res_r = None
+        if do_random:
+            res_r = bisect(lambda b: random_search(p, sc, s, spec, b, budget), spec,
+                           log("random"))  # fmt: skip
 
     out = staged.path
     l = float(p.controller.l)
@@ -209,21 +222,29 @@ def run_attack_command(args: argparse.Namespace) -> int:
     )  # fmt: skip
     if config.fits:  # the fit files of [plant]/[model] fit: path, sha256, model, gauges
         summary["run"]["fits"] = config.fits
-    files = ["attack.json", "config.toml"]
+    files = ["attack.json", "config.toml", "worst_disturbance.csv"]
     worst = res_a["at_threshold"] or max(res_a["history"], key=lambda r: r["best_ratio"])
-    tr = simulate_knots(p, sc, s, spec, worst["best_knots"])
-    sig = {k: np.asarray(v) for k, v in tr.signals.items()}
-    write_csv(out / "worst_disturbance.csv", sig)
+    with clock.phase("compute"):
+        tr = simulate_knots(p, sc, s, spec, worst["best_knots"])
+        sig = {k: np.asarray(v) for k, v in tr.signals.items()}
+    with clock.phase("write"):
+        write_csv(out / "worst_disturbance.csv", sig)
+        copy_config(out, source)
     summary["worst"] = dict(bound=worst["bound"], best_ratio=worst["best_ratio"],
                             knots=worst["best_knots"].tolist(), spacing=spec.spacing)  # fmt: skip
+    if not args.no_figures:
+        with clock.phase("figures"):
+            from piezojax.plots import sweep as sweep_plots
+
+            sweep_plots.plot_attack(sig, l, worst["bound"], worst["rate_bound"],
+                                    out / "worst.png")  # fmt: skip
+            hist = [dict(r, method="attack") for r in res_a["history"]]
+            if res_r is not None:
+                hist += [dict(r, method="random") for r in res_r["history"]]
+            sweep_plots.plot_bisection(hist, out / "bisection.png")
+        files += ["worst.png", "bisection.png"]
+    summary["run"] = clock.record(summary["run"])
     write_json(out / "attack.json", summary)
-    copy_config(out, source)
-    sweep_plots.plot_attack(sig, l, worst["bound"], worst["rate_bound"], out / "worst.png")
-    hist = [dict(r, method="attack") for r in res_a["history"]]
-    if res_r is not None:
-        hist += [dict(r, method="random") for r in res_r["history"]]
-    sweep_plots.plot_bisection(hist, out / "bisection.png")
-    files += ["worst_disturbance.csv", "worst.png", "bisection.png"]
     out = staged.commit()
     print(f"  smallest bound that breaks |e| < l: attack {res_a['threshold']:.4g} mN/s"
           + ("" if res_r is None else f", random search {res_r['threshold']:.4g} mN/s")

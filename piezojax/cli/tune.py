@@ -23,12 +23,14 @@ from piezojax.cli.common import (
     CONFIG,
     EXIT_OK,
     FORCE,
+    NO_FIGURES,
     NO_PROGRESS,
     OUT,
     copy_config,
     output_dir,
     read_raw,
     subcommand,
+    timings,
     warn,
 )
 from piezojax.io import write_json, write_text
@@ -52,7 +54,7 @@ def tuned_toml(raw: dict, result, base=None) -> str:
 
 
 @subcommand("tune", "tune controller and observer gains by gradient descent", CONFIG, OUT,
-            FORCE, NO_PROGRESS)  # fmt: skip
+            FORCE, NO_PROGRESS, NO_FIGURES)  # fmt: skip
 def run_tune_command(args: argparse.Namespace) -> int:
     """Tune the gains named in the [tune] section of CONFIG.toml (a simulate config plus
     [tune]) over its training scenarios and write into DIR: tuned.toml (a simulate config with
@@ -60,21 +62,24 @@ def run_tune_command(args: argparse.Namespace) -> int:
     sets before and after), config.toml (verbatim) and PNG figures (learning curve, test-set
     distributions, one trajectory before/after)."""
     from piezojax.config.tune import parse_tune_config
-    from piezojax.plots import tune as tune_plots
     from piezojax.studies.objective import REPORTED
     from piezojax.studies.tune import SET_TAGS, draw_set, trajectory, tune
 
-    raw, source = read_raw(args.config)
-    base = args.config.resolve().parent  # relative fit paths start here
-    config, spec, _ = parse_tune_config(raw, base)
-    staged = output_dir(args, args.config)
+    clock = timings(args)
+    with clock.phase("parse"):
+        raw, source = read_raw(args.config)
+        base = args.config.resolve().parent  # relative fit paths start here
+        config, spec, _ = parse_tune_config(raw, base)
+        staged = output_dir(args, args.config)
     s = config.settings
     progress = not args.no_progress and sys.stderr.isatty()
     t0 = time.perf_counter()
-    sets = {k: draw_set(spec, k, config.params, config.scenario, s.t_end) for k in SET_TAGS}
-    result = tune(spec, config.params, config.scenario, s, progress=progress, log=warn,
-                  sets=sets, gradient=config.gradient)  # fmt: skip
-    text = tuned_toml(raw, result, base)
+    with clock.phase("compute"):
+        sets = {k: draw_set(spec, k, config.params, config.scenario, s.t_end) for k in SET_TAGS}
+        result = tune(spec, config.params, config.scenario, s, progress=progress, log=warn,
+                      sets=sets, gradient=config.gradient)  # fmt: skip
+    with clock.phase("parse"):  # checks that the tuned.toml parses back
+        text = tuned_toml(raw, result, base)
     out = staged.path
     l = float(config.params.controller.l)
     test = result.metrics["test"]
@@ -104,27 +109,39 @@ def run_tune_command(args: argparse.Namespace) -> int:
     )  # fmt: skip
     if config.fits:  # the fit files of [plant]/[model] fit: path, sha256, model, gauges
         report["run"]["fits"] = config.fits
-    write_text(out / "tuned.toml", text)
-    write_json(out / "tune.json", report)
-    copy_config(out, source)
+    with clock.phase("write"):
+        write_text(out / "tuned.toml", text)
+        copy_config(out, source)
 
-    name = args.config.stem
-    tune_plots.plot_learning_curve(result.history, out / "learning_curve.png",
-                                   title=f"{name}: objective while tuning")  # fmt: skip
-    tune_plots.plot_test_distributions(test["per_scenario_before"], test["per_scenario_after"],
-                                       l, out / "test_distributions.png",
-                                       title=f"{name}: {spec.n_test} held-out test scenarios")  # fmt: skip
-    ise = np.asarray(test["per_scenario_before"]["ise"])
-    i = int(np.argsort(ise)[len(ise) // 2])  # the median scenario of the initial gains
-    d = jax.tree.map(lambda a: a[i], sets["test"])
-    tr = [trajectory(p, d, s, spec).signals for p in (config.params, result.params_tuned)]
-    tune_plots.plot_trajectory_pair(*tr, l, out / "trajectory.png",
-                                    title=f"{name}: test scenario {i} (median ISE before)")  # fmt: skip
+    figures = []
+    if not args.no_figures:
+        name = args.config.stem
+        ise = np.asarray(test["per_scenario_before"]["ise"])
+        i = int(np.argsort(ise)[len(ise) // 2])  # the median scenario of the initial gains
+        with clock.phase("compute"):
+            d = jax.tree.map(lambda a: a[i], sets["test"])
+            tr = [trajectory(p, d, s, spec).signals for p in (config.params, result.params_tuned)]
+        with clock.phase("figures"):
+            from piezojax.plots import tune as tune_plots
+
+            tune_plots.plot_learning_curve(result.history, out / "learning_curve.png",
+                                           title=f"{name}: objective while tuning")  # fmt: skip
+            tune_plots.plot_test_distributions(
+                test["per_scenario_before"], test["per_scenario_after"], l,
+                out / "test_distributions.png",
+                title=f"{name}: {spec.n_test} held-out test scenarios",
+            )  # fmt: skip
+            tune_plots.plot_trajectory_pair(*tr, l, out / "trajectory.png",
+                                            title=f"{name}: test scenario {i} (median ISE "
+                                            "before)")  # fmt: skip
+        figures = ["learning_curve.png", "test_distributions.png", "trajectory.png"]
+    report["run"] = clock.record(report["run"])
+    write_json(out / "tune.json", report)
     out = staged.commit()
     b, a = test["before"], test["after"]
     print(f"tuned {', '.join(spec.gains.names)} in {result.wall_time_s:.1f} s; test set "
           f"({spec.n_test}): mean ISE {b['mean_ise']:.4g} -> {a['mean_ise']:.4g} mN^2 s, "
           f"mean effort {b['mean_effort']:.4g} -> {a['mean_effort']:.4g} V^2/s, |e| < l held "
           f"{b['barrier_held']} -> {a['barrier_held']} of {b['n']}")  # fmt: skip
-    print(f"  wrote tuned.toml, tune.json, config.toml and 3 figures to {out}")
+    print(f"  wrote tuned.toml, tune.json, config.toml and {len(figures)} figures to {out}")
     return EXIT_OK

@@ -10,7 +10,7 @@ import pathlib
 import numpy as np
 
 from piezojax.config.common import ConfigError, check_keys
-from piezojax.config.simulation import Config, parse_config, require_classical
+from piezojax.config.simulation import Config, parse_config
 from piezojax.studies.attack import AttackSpec, check_attack
 
 #: The keys of ``[attack]``: the fields of ``AttackSpec``, and whether to compare with random
@@ -34,7 +34,7 @@ def parse_attack_config(
     rs = at.pop("random_search", True)
     if not isinstance(rs, bool):
         raise ConfigError(f"'attack.random_search' must be true or false, got {rs!r}")
-    config = require_classical(parse_config(raw, base), "an attack config")
+    config = parse_config(raw, base)  # any true plant: the attack shapes the disturbance only
     try:
         spec = AttackSpec(**at)
     except (TypeError, ValueError) as err:

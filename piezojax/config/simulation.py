@@ -357,26 +357,12 @@ def parse_config(raw: dict, base: pathlib.Path | None = None) -> Config:
                   gradient=gradient, fits=fits)  # fmt: skip
 
 
-def require_classical(config: Config, what: str) -> Config:
-    """``config`` if its true plant is the classical ``PlantParams`` (what sweeps, tuning and
-    attacks draw around and perturb), else ``ConfigError`` naming the fit (``what`` names the
-    kind of config)."""
-    if not is_classical(config.params.plant):
-        model = config.fits.get("plant", {}).get("model", "?")
-        raise ConfigError(
-            f"{what} needs a classical plant (it draws and perturbs the nine parameters of "
-            f"SPEC §1), but [plant] fit gives a {type(config.params.plant).__name__} ('{model}' "
-            "fit): use a 'force' or 'displacement' fit, or run this plant with simulate"
-        )
-    return config
-
-
 def split_config(raw: dict, section: str, allowed, what: str,
                  base: pathlib.Path | None = None) -> tuple[Config, dict]:  # fmt: skip
     """A simulate configuration plus one extra section (``[sweep]``, ``[tune]``): the parsed
-    ``Config`` of every other section (its classical plant required, ``require_classical``)
-    and the extra section's table, whose keys must be among ``allowed`` (``what`` names the
-    kind of config in the error); ``base`` as for ``parse_config``."""
+    ``Config`` of every other section (its true plant any plant ``[plant]`` gives, a fit's
+    included) and the extra section's table, whose keys must be among ``allowed`` (``what``
+    names the kind of config in the error); ``base`` as for ``parse_config``."""
     raw = dict(raw)
     if section not in raw:
         raise ConfigError(f"missing section [{section}] ({what} is a simulate config plus it)")
@@ -384,7 +370,7 @@ def split_config(raw: dict, section: str, allowed, what: str,
     for k in table:
         if k not in allowed:
             raise ConfigError(f"unknown key '{section}.{k}'; allowed: {', '.join(allowed)}")
-    return require_classical(parse_config(raw, base), what), table
+    return parse_config(raw, base), table
 
 
 def load_config(path: str | pathlib.Path) -> Config:

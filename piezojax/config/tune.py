@@ -10,8 +10,8 @@ import pathlib
 
 from piezojax import limits
 from piezojax.config.common import ConfigError, check_keys, integer, number, read_toml
-from piezojax.config.scenarios import distribution_from_table
 from piezojax.config.simulation import Config, split_config
+from piezojax.config.sweep import scenario_distribution
 from piezojax.sim.loop import LoopParams
 from piezojax.studies.gains import LAW_GAINS, OBSERVER_GAINS, ORDER, GainMap, gain_of
 from piezojax.studies.objective import Objective
@@ -47,7 +47,7 @@ def parse_tune_config(raw: dict, base: pathlib.Path | None = None) -> tuple[Conf
         k1 = [10.0, 3000.0]
         [tune.objective]          # studies.objective.Objective
         effort = 0.1
-        [tune.scenarios]          # config.scenarios.distribution_from_table
+        [tune.scenarios]          # config.sweep.scenario_distribution (a fit's plant too)
         ...
         [tune.random_search]      # used by experiments: seeds and budget multiple
         seeds = [0, 1, 2]
@@ -56,7 +56,7 @@ def parse_tune_config(raw: dict, base: pathlib.Path | None = None) -> tuple[Conf
     the folder that relative ``fit`` paths start from (the configuration file's).
     """
     config, tt = split_config(raw, "tune", _TUNE_KEYS, "a tuning config", base)
-    dist = distribution_from_table(tt.get("scenarios", {}), "tune.scenarios")
+    dist = scenario_distribution(tt.get("scenarios", {}), "tune.scenarios", config.params.plant)
     kind = config.params.controller.kind
     names = tt.get("gains", [*OBSERVER_GAINS, *LAW_GAINS[kind]])
     if not isinstance(names, list) or not all(isinstance(n, str) for n in names):

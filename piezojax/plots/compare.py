@@ -11,7 +11,7 @@ from typing import Any
 
 import numpy as np
 
-from piezojax.plots.simulation import new_figure, save_figure
+from piezojax.plots.render import Margins, new_figure, save_figure
 
 _COLORS = ("#d62728", "#1f77b4", "#2ca02c", "#9467bd", "#ff7f0e", "#8c564b", "#e377c2",
            "#17becf", "#bcbd22", "#7f7f7f")  # fmt: skip
@@ -28,7 +28,10 @@ def plot_comparison(
     n = len(rows) + 1
     ncols = min(4, n)
     nrows = math.ceil(n / ncols)
-    fig, axes = new_figure(nrows, ncols, figsize=(3.3 * ncols, 3.0 * nrows + 0.4))
+    # Small type (8 pt labels, 7 pt ticks) and a two-line title on the residual panel.
+    margins = Margins(left=0.62, right=0.12, bottom=0.45, top=0.45, wspace=0.7, hspace=0.8)
+    fig, axes = new_figure(nrows, ncols, figsize=(3.3 * ncols, 3.0 * nrows + 0.4),
+                           margins=margins)  # fmt: skip
     axes = np.atleast_1d(axes).ravel()
     t0, t1 = result["test_window"]
     for i, r in enumerate(rows):

@@ -13,14 +13,17 @@ import pathlib
 from collections.abc import Mapping, Sequence
 
 import numpy as np
-from matplotlib.backends.backend_agg import FigureCanvasAgg
-from matplotlib.figure import Figure
 
 from piezojax import io
-
-#: Default figure size [in] and resolution [dpi].
-FIGSIZE = (8.0, 4.5)
-DPI = 130
+from piezojax.plots.render import (  # noqa: F401  (DPI, FIGSIZE: re-exported)
+    DPI,
+    FIGSIZE,
+    SUPTITLE_IN,
+    TITLE_IN,
+    Margins,
+    new_figure,
+    save_figure,
+)
 
 #: Colours by role, so that a signal looks the same in every figure.
 COLORS = dict(
@@ -31,26 +34,6 @@ COLORS = dict(
 
 #: Style of a published curve drawn over ours: thin, dashed, black.
 PUBLISHED_STYLE = dict(color=COLORS["published"], lw=0.9, ls=(0, (4, 3)), alpha=0.85)
-
-
-def new_figure(nrows: int = 1, ncols: int = 1, *, figsize=None, sharex: bool = False):
-    """A pyplot-free ``Figure`` with an Agg canvas and its axes (squeezed like ``subplots``)."""
-    if figsize is None:
-        figsize = (FIGSIZE[0], FIGSIZE[1] if nrows == 1 else 2.6 * nrows + 0.6)
-    fig = Figure(figsize=figsize, dpi=DPI, layout="constrained")
-    FigureCanvasAgg(fig)
-    axes = fig.subplots(nrows, ncols, sharex=sharex, squeeze=False)
-    for ax in axes.flat:
-        ax.grid(True, alpha=0.3, lw=0.6)
-    return fig, (axes[0, 0] if axes.size == 1 else axes.squeeze())
-
-
-def save_figure(fig: Figure, path: str | os.PathLike) -> pathlib.Path:
-    """Save ``fig`` as PNG at ``path`` atomically and return the path."""
-    path = pathlib.Path(path)
-    with io.atomic_path(path) as tmp:
-        fig.savefig(tmp, format="png", dpi=DPI)
-    return path
 
 
 def _np(signals: Mapping[str, object]) -> dict[str, np.ndarray]:
@@ -118,7 +101,7 @@ def plot_simulation(
     paths.append(save_figure(fig, out / "force.png"))
 
     # Tracking error with the barrier, full horizon and the first 0.1 s.
-    fig, (ax, ax2) = new_figure(1, 2, figsize=(10, 4.2))
+    fig, (ax, ax2) = new_figure(1, 2, figsize=(10, 4.2), margins=Margins(wspace=1.25))  # long title
     for a, stop in ((ax, None), (ax2, 0.1)):
         m = slice(None) if stop is None else t <= stop + 1e-12
         a.plot(t[m], s["e"][m], color=COLORS["e"], lw=1.3, label="$e = f - f^d$")
@@ -232,7 +215,12 @@ def plot_panels(
     nrows = -(-n // ncols)
     if figsize is None:
         figsize = (8.0 if ncols == 1 else 6.0 * ncols, 2.7 * nrows + 0.7)
-    fig, axes = new_figure(nrows, ncols, sharex=sharex, figsize=figsize)
+    titled = any(p.get("title") for p in panels)  # a panel title needs room above its axes
+    margins = Margins(
+        top=TITLE_IN * titled + SUPTITLE_IN * bool(title) + 0.12,
+        hspace=(0.18 if sharex else Margins.hspace) + TITLE_IN * titled,
+    )
+    fig, axes = new_figure(nrows, ncols, sharex=sharex, figsize=figsize, margins=margins)
     axes = np.atleast_1d(axes).reshape(-1)
     for ax in axes[n:]:
         ax.set_visible(False)

@@ -40,6 +40,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax import Array
 
 from piezojax._pytree import pytree_dataclass
@@ -48,6 +49,7 @@ from piezojax.models.controllers import ControllerGains, control_law
 from piezojax.models.observer import ObserverGains, observer_gain
 from piezojax.models.params import ForceCoefficients, PlantParams, force_coefficients
 from piezojax.models.plant import force_rate, hysteresis_rate
+from piezojax.models.signals import grid_tables, values_on_steps
 from piezojax.sim.digital import ControllerState, check_digital, controller_update, params_of
 from piezojax.sim.hooks import NO_HOOKS, Hooks
 from piezojax.sim.integrate import rk_step, tableau
@@ -149,11 +151,29 @@ def init(params: LoopParams, scenario: Scenario, settings: SimSettings) -> LoopC
     )  # fmt: skip
 
 
-def stage_inputs(scenario: Scenario, n: Array, settings: SimSettings, dtype) -> dict:
+def _stage_offsets(settings: SimSettings) -> tuple[np.ndarray, float]:
+    """The stage times of a step as offsets in steps (static), and the step's period [s]."""
+    tab = tableau(settings.method)
+    offsets = (np.arange(settings.substeps)[:, None] + np.asarray(tab.c)) / settings.substeps
+    return offsets, settings.substeps * settings.dt
+
+
+def stage_tables(scenario: Scenario, steps: int, settings: SimSettings, dtype):
+    """What ``stage_inputs`` computes for blocks of ``steps`` consecutive steps that depends on
+    the scenario alone (``signals.grid_tables`` of its disturbance; ``None`` if nothing):
+    computed once, passed to ``stage_inputs(..., tables=...)`` of every block."""
+    offsets, T = _stage_offsets(settings)
+    return grid_tables(scenario.disturbance, T, offsets, steps, dtype)
+
+
+def stage_inputs(scenario: Scenario, n: Array, settings: SimSettings, dtype, tables=None) -> dict:
     """The signals at every stage time of scan step ``n`` (or of an array of steps).
 
     Leaves have shape ``n.shape + (substeps, stages)``: times
-    $t = n\\,T + j\\,\\Delta t + c_i \\Delta t$.
+    $t = n\\,T + j\\,\\Delta t + c_i \\Delta t$. The disturbance is evaluated through
+    ``signals.values_on_steps`` (its ``value_on_steps`` on a vector of consecutive steps,
+    equal to ``value(t)`` to rounding). ``tables``: ``stage_tables(scenario, len(n), ...)``,
+    for ``n`` consecutive steps (the caller's promise: not checked).
     """
     tab = tableau(settings.method)
     n = jnp.asarray(n)
@@ -162,11 +182,14 @@ def stage_inputs(scenario: Scenario, n: Array, settings: SimSettings, dtype) -> 
     t = (
         (n.astype(dtype) * settings.substeps)[..., None, None] + j[:, None] + c[None, :]
     ) * jnp.asarray(settings.dt, dtype)
+    # the same times as (step, offset in steps), for a signal that evaluates faster on a grid
+    offsets, T = _stage_offsets(settings)
+    delta = values_on_steps(scenario.disturbance, t, n, T, offsets, tables)
     return dict(
         t=t,
         f_ref=scenario.reference.value(t).astype(dtype),
         f_ref_rate=scenario.reference.rate(t).astype(dtype),
-        delta=scenario.disturbance.value(t).astype(dtype),
+        delta=delta.astype(dtype),
     )
 
 

@@ -27,6 +27,7 @@ from jax import Array
 
 from piezojax import limits
 from piezojax._pytree import pytree_dataclass
+from piezojax._xla import cache as compile_cache
 from piezojax._xla.barrier import FusionBarriers
 from piezojax._xla.internals import is_tracer
 from piezojax.gradients.checkpoint import checkpointed_scan, rematerialize
@@ -34,7 +35,15 @@ from piezojax.gradients.packing import pack_model
 from piezojax.gradients.strategy import Auto, Plan, Strategy, resolve, with_sensitivities
 from piezojax.models.signals import measurement_noise
 from piezojax.sim.diagnostics import check_finite, check_simulation_size
-from piezojax.sim.loop import LoopParams, Scenario, init, prepare, stage_inputs, step
+from piezojax.sim.loop import (
+    LoopParams,
+    Scenario,
+    init,
+    prepare,
+    stage_inputs,
+    stage_tables,
+    step,
+)
 from piezojax.sim.metrics import ONLINE_SIGNALS, OnlineMetrics
 from piezojax.sim.settings import SimSettings
 
@@ -126,11 +135,13 @@ def drive(params: LoopParams, scenario: Scenario, settings: SimSettings, plan: P
         else:
             state, ys = jax.lax.scan(one_step, state, head)
     else:
+        # what the blocks' signals need of the scenario alone, once (e.g. phasor tables)
+        tables = stage_tables(scenario, block, settings, dtype)
 
         def one_block(state, b):
             # signals and noise of the whole block at once (vectorised), then the steps
             ns = b * block + jnp.arange(block, dtype=jnp.int32)
-            xs = (ns, stage_inputs(scenario, ns, settings, dtype), noise_of(ns))
+            xs = (ns, stage_inputs(scenario, ns, settings, dtype, tables), noise_of(ns))
             return jax.lax.scan(one_step, state, xs)
 
         if checkpoint:
@@ -206,7 +217,13 @@ def simulate(
     # The compiled loop inside the custom JVP of with_sensitivities, not the other way round,
     # so that the JVP rule sees the vmap-s around simulate.
     run = with_sensitivities(_run, plan, compiled=_run_compiled, settings=settings)
-    traj = run(params, scenario, noise, delay)
+    args = (params, scenario, noise, delay)
+    if compile_cache.active() and not any(map(is_tracer, jax.tree.leaves(args))):
+        # concrete inputs (nothing to differentiate or batch): the program may come whole from
+        # the persistent cache that the CLI turned on (piezojax._xla.cache), the same values
+        run = compile_cache.compiled(_run_compiled, args, name="simulate", static=(settings, plan),
+                                     kwargs=dict(settings=settings, plan=plan))  # fmt: skip
+    traj = run(*args)
     if check and not is_tracer(traj.nonfinite_step):
         check_finite(traj, params, settings)
     return traj
@@ -266,7 +283,7 @@ def _online_metrics(params, scenario, noise_std, noise_key, delay, u_limit, *, s
                     after, beta, block, checkpoint, cap, soft_after,
                     live=None) -> dict[str, Array]:  # fmt: skip
     """``online_metrics`` with its arguments checked and ``block`` chosen."""
-    dtype = jnp.result_type(params.plant.A, scenario.f0)
+    dtype = jnp.result_type(params.plant.p, scenario.f0)
 
     def noise_at(n):
         if noise_key is None:

@@ -42,6 +42,7 @@ from piezojax.models.signals import SignalSum
 from piezojax.sim.loop import LoopParams, Scenario
 from piezojax.sim.run import AUTO, online_metrics, simulate
 from piezojax.sim.settings import SimSettings
+from piezojax.studies.fit_plants import plant_dtype
 from piezojax.studies.memory import gradient_bytes
 
 #: The objective's cap on |e|/l (bounded once broken; 1.5 keeps a gradient through the barrier).
@@ -233,7 +234,7 @@ def gradient_attack(params: LoopParams, scenario: Scenario, settings: SimSetting
     start's smooth maximum per iteration), ``wall_time_s``. ``gradient``: how the ascent's
     gradient is computed (``piezojax.gradients``; the configuration's ``[simulation]`` keys).
     """
-    dtype = jnp.result_type(params.plant.A)
+    dtype = plant_dtype(params.plant)
     check_attack(spec, settings, jnp.dtype(dtype).itemsize)
     n = n_knots(settings.t_end, spec.spacing)
     key = jax.random.PRNGKey(spec.seed) if key is None else key
@@ -267,7 +268,7 @@ def random_search(params: LoopParams, scenario: Scenario, settings: SimSettings,
                   spec: AttackSpec, bound: float, n: int, key: Array | None = None) -> dict:  # fmt: skip
     """The best of ``n`` random disturbances at bound $D$ (the attack's start distribution,
     projected onto the bound); same keys as ``attack`` returns, ``simulations = n``."""
-    dtype = jnp.result_type(params.plant.A)
+    dtype = plant_dtype(params.plant)
     check_attack(dataclasses.replace(spec, starts=1), settings, jnp.dtype(dtype).itemsize)
     nk = n_knots(settings.t_end, spec.spacing)
     key = jax.random.PRNGKey(spec.seed + 1_000_003) if key is None else key
@@ -325,6 +326,6 @@ def bisect(search, spec: AttackSpec, log=None) -> dict:
 
 def simulate_knots(params, scenario, settings, spec: AttackSpec, knots: ArrayLike):
     """The full trajectory (``simulate``) under the disturbance ``knots`` (for plots/CSV)."""
-    knots = jnp.asarray(knots, jnp.result_type(params.plant.A))
+    knots = jnp.asarray(knots, plant_dtype(params.plant))
     sc = _scenario_with(scenario, knots, spec.spacing, spec.on_top)
     return simulate(params, sc, settings, check=False)

@@ -24,6 +24,7 @@ from piezojax.models.params import PHYSICAL_NAMES, PUBLISHED_FILE, TABLE_I
 from piezojax.sim.loop import LoopParams, Scenario
 from piezojax.sim.run import online_metrics
 from piezojax.sim.settings import SimSettings
+from piezojax.studies.fit_plants import plant_dtype, plant_parameters
 from piezojax.studies.scenarios import (
     Draw,
     ScenarioDistribution,
@@ -43,7 +44,8 @@ def design_conditions(params: LoopParams) -> dict[str, Array]:
     l_o}$, SPEC §5): outcomes to record, not errors."""
     P_, g = params.plant, params.observer
     return dict(
-        lemma5_holds=P_.B > jnp.abs(P_.Gamma),
+        # plants without the classical B, Gamma (drive plants of fits): not shown to hold
+        lemma5_holds=P_.B > jnp.abs(P_.Gamma) if hasattr(P_, "Gamma") else jnp.asarray(False),
         observer_S_pd=g.l_o * g.k_o < g.theta**3,
         observer_hurwitz=g.theta > 0.5 * jnp.cbrt(g.k_o * g.l_o),
     )
@@ -100,7 +102,8 @@ def _disturbance_fields(scenario: Scenario, dist) -> tuple[str, ...]:
     d = scenario.disturbance
     if not dataclasses.is_dataclass(d):
         return ()
-    return tuple(f.name for f in dataclasses.fields(d) if np.ndim(getattr(d, f.name)) == 0)
+    return tuple(f.name for f in dataclasses.fields(d)
+                 if not f.metadata.get("static") and np.ndim(getattr(d, f.name)) == 0)  # fmt: skip
 
 
 @dataclasses.dataclass(frozen=True)
@@ -179,7 +182,7 @@ class SweepSpec:
 def _apply_before(params: LoopParams, name: str, value, source: str = "table") -> LoopParams:
     """Grid values that set the nominal the random draw perturbs (plant, model, gains)."""
     section, _, key = name.partition(".")
-    dtype = jnp.result_type(params.plant.A)
+    dtype = plant_dtype(params.plant)
     value = jnp.asarray(value, dtype)
     if key == "set":
         table = {"table": TABLE_I, "file": PUBLISHED_FILE}[source]
@@ -199,7 +202,7 @@ def _apply_before(params: LoopParams, name: str, value, source: str = "table") -
 def _apply_after(d: Draw, name: str, value) -> Draw:
     """Grid values that override what was drawn (disturbance fields, initial state, noise)."""
     section, _, key = name.partition(".")
-    dtype = jnp.result_type(d.params.plant.A)
+    dtype = plant_dtype(d.params.plant)
     value = jnp.asarray(value, dtype)
     if section == "disturbance":
         dist = replace(d.scenario.disturbance, **{key: value})
@@ -243,8 +246,9 @@ def evaluate_one(seed, index, spec, params, scenario, settings, cell_values) -> 
     m = online_metrics(d.params, d.scenario, settings, d.noise_std, key, beta=spec.beta,
                        block=spec.block, delay=d.delay)  # fmt: skip
     out = dict(m, **design_conditions(d.params))
-    for n in PHYSICAL_NAMES:
-        out[f"plant.{n}"] = getattr(d.params.plant, n)
+    for n in plant_parameters(d.params.plant):  # the nine of the classical plant
+        if jnp.ndim(getattr(d.params.plant, n)) == 0:
+            out[f"plant.{n}"] = getattr(d.params.plant, n)
     if hasattr(d.scenario.disturbance, "gain"):
         out["disturbance.gain"] = d.scenario.disturbance.gain
     out["initial.f"] = d.scenario.f0
@@ -267,7 +271,7 @@ def reproduce(spec: SweepSpec, params: LoopParams, scenario: Scenario, settings:
     ``sweep.csv`` with ``simulate(d.params, d.scenario, with_max_delay(settings, spec), noise,
     delay=int(d.delay))``."""
     settings = with_max_delay(settings, spec)
-    cells = jnp.asarray(spec.cell_values(), jnp.result_type(params.plant.A))
+    cells = jnp.asarray(spec.cell_values(), plant_dtype(params.plant))
     d = scenario_draw(spec.seed, jnp.asarray(index, jnp.int32), spec, params, scenario,
                       settings, cells)  # fmt: skip
     noise = noise_sequence(d, settings.n_steps + 1) if spec.noise_active else None

@@ -40,10 +40,19 @@ import numpy as np
 from jax import Array
 from jax.typing import ArrayLike
 
-from piezojax._pytree import pytree_dataclass, replace
+from piezojax._pytree import pytree_dataclass, replace, static_field
 from piezojax.models.params import PHYSICAL_NAMES, PUBLISHED_FILE, TABLE_I, PlantParams
-from piezojax.models.signals import measurement_noise
+from piezojax.models.signals import (
+    StepGrid,
+    harmonic_rate,
+    harmonic_sum,
+    harmonic_tables,
+    harmonics,
+    harmonics_on_steps,
+    measurement_noise,
+)
 from piezojax.sim.loop import LoopParams, Scenario
+from piezojax.studies.fit_plants import draw_fitted_plant, is_classical, plant_dtype
 
 FAMILIES = ("fixed", "paper", "sines", "pulses", "noise", "mixed")
 MIXED_FAMILIES = ("paper", "sines", "pulses", "noise")
@@ -59,11 +68,14 @@ STEP_WIDTH = 1e9
 @pytree_dataclass
 class CompositeDisturbance:
     r"""$\delta(t) = G\,[c\cos t + b + \sum_j A_j\,1\{s_j \le t < s_j + w_j\}
-    + \sum_k a_k \sin(\omega_k t + \phi_k)]$ [mN/s].
+    + \sum_k a_k \sin(\omega_k t + \phi_k) + \sum_k x_k \cos\nu_k t + y_k \sin\nu_k t]$ [mN/s].
 
     ``gain`` $G$, ``cos_amp`` $c$, ``offset`` $b$; pulses ``pulse_start`` $s_j$ [s],
     ``pulse_width`` $w_j$ [s] (``STEP_WIDTH`` for a step), ``pulse_amp`` $A_j$; sines
-    ``sine_amp`` $a_k$, ``sine_omega`` $\omega_k$ [rad/s], ``sine_phase`` $\phi_k$ [rad].
+    ``sine_amp`` $a_k$, ``sine_omega`` $\omega_k$ [rad/s], ``sine_phase`` $\phi_k$ [rad];
+    noise harmonics ``noise_cos`` $x_k$, ``noise_sin`` $y_k$ at $\nu_k = k\,\nu_c/n$
+    (``noise_omega()``), $n$ their number, $\nu_c$ the static ``noise_cutoff`` [rad/s]: the
+    same frequencies for every scenario, so that a batch shares their tables.
     ``rate`` omits the pulses' impulses (as ``signals.PaperDisturbance``): it is not fed forward.
     The letter's disturbance is ``CompositeDisturbance.paper(G)`` (equal to
     ``signals.PaperDisturbance(G)`` on every t, tested).
@@ -78,6 +90,9 @@ class CompositeDisturbance:
     sine_amp: Array
     sine_omega: Array
     sine_phase: Array
+    noise_cos: Array
+    noise_sin: Array
+    noise_cutoff: float = static_field(default=1.0)
 
     @classmethod
     def paper(cls, gain=1.0, start=5.5, width=1.0, n_pulses=0, n_sines=0, dtype=None):
@@ -91,22 +106,45 @@ class CompositeDisturbance:
             pulse_width=jnp.concatenate([jnp.stack([width, width]), z(n_pulses)]),
             pulse_amp=jnp.concatenate([a([2.0, -2.0]), z(n_pulses)]),
             sine_amp=z(n_sines), sine_omega=z(n_sines), sine_phase=z(n_sines),
+            noise_cos=z(0), noise_sin=z(0),
         )  # fmt: skip
 
-    def value(self, t: ArrayLike) -> Array:
-        t = jnp.asarray(t)
+    def noise_omega(self) -> Array:
+        """The noise harmonics' frequencies [rad/s], of static data alone (``signals.harmonics``)."""
+        return harmonics(self.noise_cos.shape[-1], self.noise_cutoff, self.noise_cos.dtype)
+
+    def _groups(self) -> tuple:
+        return ((self.sine_amp, self.sine_omega, self.sine_phase, None),
+                (self.noise_sin, self.noise_omega(), None, self.noise_cos))  # fmt: skip
+
+    def _terms(self, t: Array, harmonic: Array) -> Array:
         tp = t[..., None]
         inside = (tp >= self.pulse_start) & (tp < self.pulse_start + self.pulse_width)
         pulses = jnp.sum(jnp.where(inside, self.pulse_amp, 0.0), -1)
-        sines = jnp.sum(self.sine_amp * jnp.sin(self.sine_omega * tp + self.sine_phase), -1)
-        return self.gain * (self.cos_amp * jnp.cos(t) + self.offset + pulses + sines)
+        return self.gain * (self.cos_amp * jnp.cos(t) + self.offset + pulses + harmonic)
+
+    def value(self, t: ArrayLike) -> Array:
+        t = jnp.asarray(t)
+        return self._terms(t, sum(harmonic_sum(t, *g) for g in self._groups()))
+
+    def grid_tables(self, period: float, offsets: np.ndarray, steps: int, dtype):
+        """The phasor tables of the sines and the noise (``signals.harmonic_tables``)."""
+        oms = [g[1] for g in self._groups()]
+        return harmonic_tables(oms, period, offsets, steps, dtype)
+
+    def value_on_steps(self, grid: StepGrid, tables=None) -> Array | None:
+        r"""``value(grid.t)`` to rounding: the pulses and $c\cos t$ at ``grid.t`` itself (as
+        ``value``: the pulse edges exactly where it puts them), the sines and the noise by angle
+        addition (``signals.harmonics_on_steps``); ``None`` without sine or noise slots (nothing
+        to gain: the loop evaluates ``value``)."""
+        if self.sine_amp.size + self.noise_cos.size == 0:
+            return None
+        return self._terms(grid.t, harmonics_on_steps(grid, self._groups(), tables))
 
     def rate(self, t: ArrayLike) -> Array:
         t = jnp.asarray(t)
-        tp = t[..., None]
-        w = self.sine_amp * self.sine_omega
-        sines = jnp.sum(w * jnp.cos(self.sine_omega * tp + self.sine_phase), -1)
-        return self.gain * (-self.cos_amp * jnp.sin(t) + sines)
+        harmonic = sum(harmonic_rate(t, *g) for g in self._groups())
+        return self.gain * (-self.cos_amp * jnp.sin(t) + harmonic)
 
 
 # --------------------------------------------------------------------------------------------
@@ -168,14 +206,13 @@ class DisturbanceFamily:
             raise ValueError(f"weights must be 4 numbers >= 0 (for {MIXED_FAMILIES}), got {w}")
         object.__setattr__(self, "weights", w)
 
-    def slots(self) -> tuple[int, int]:
-        """(number of random pulse slots, number of sine slots) of the drawn signal."""
+    def slots(self) -> tuple[int, int, int]:
+        """(number of random pulse slots, of sine slots, of noise harmonics) of the drawn
+        signal; a mixed draw has all three (each masked by the family drawn)."""
         k = self.kind
         n_p = self.n_pulses if k in ("pulses", "mixed") else 0
-        n_s = (self.n_sines if k in ("sines", "mixed") else 0) + (
-            self.n_noise if k in ("noise", "mixed") else 0
-        )
-        return n_p, n_s
+        n_s = self.n_sines if k in ("sines", "mixed") else 0
+        return n_p, n_s, self.n_noise if k in ("noise", "mixed") else 0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -183,7 +220,9 @@ class PlantUncertainty:
     r"""The true plant of each scenario: a Table I set chosen uniformly from ``sets`` (empty: the
     configuration's plant), then each parameter in ``names`` multiplied by $1 + r\,U(-1, 1)$,
     $r$ = ``relative`` (0.2 = ±20 %). ``model_follows_set``: the observer and controller assume
-    the chosen set (the letter's Figure 7 way) instead of the configuration's model."""
+    the chosen set (the letter's Figure 7 way) instead of the configuration's model. Around a
+    plant that is not the classical one (a fit's) the draws perturb that plant's own parameters
+    (``studies.fit_plants``: ``names`` left at their default stand for all of them)."""
 
     relative: float = 0.0
     sets: tuple[int, ...] = ()
@@ -286,9 +325,7 @@ def draw_disturbance(
     All uniform variates come from one ``uniform(key_u, (n,))`` call and all normal ones from
     one ``normal(key_n, ...)`` call (one random-bits kernel each: small programs, fast compiles).
     """
-    n_p, n_s = fam.slots()
-    n_sin = fam.n_sines if fam.kind in ("sines", "mixed") else 0
-    n_noi = n_s - n_sin
+    n_p, n_sin, n_noi = fam.slots()
     k_u, k_n = jax.random.split(key)
     u = jax.random.uniform(k_u, (4 + 4 * n_p + 3 * n_sin,), dtype)
     pos = [0]
@@ -311,14 +348,11 @@ def draw_disturbance(
         is_step, jnp.asarray(STEP_WIDTH, dtype), _log_scale(nxt(n_p), fam.random_pulse_width)
     )
     pa = _scale(nxt(n_p), fam.pulse_amplitude)
-    # random sines, then band-limited noise, concatenated in the sine slots
+    # random sines, then band-limited noise (x cos + y sin at the static harmonics)
     sa = _scale(nxt(n_sin), fam.sine_amplitude)
     so = _log_scale(nxt(n_sin), fam.sine_omega)
     sp = _scale(nxt(n_sin), (0.0, 2 * math.pi))
     xy = jax.random.normal(k_n, (2, n_noi), dtype) * (fam.noise_std / math.sqrt(max(n_noi, 1)))
-    na = jnp.sqrt(xy[0] ** 2 + xy[1] ** 2)
-    nph = jnp.arctan2(xy[0], xy[1])  # x cos + y sin = sqrt(x²+y²) sin(ωt + atan2(x, y))
-    no = jnp.arange(1, n_noi + 1, dtype=dtype) * (fam.noise_cutoff / max(n_noi, 1))
 
     if fam.kind == "mixed":
         cum = np.cumsum(fam.weights) / np.sum(fam.weights)
@@ -327,7 +361,7 @@ def draw_disturbance(
         which = jnp.asarray(MIXED_FAMILIES.index(fam.kind))
     is_paper, is_sines, is_pulses, is_noise = (which == i for i in range(4))
     pulse_mask = jnp.concatenate([jnp.full(2, is_paper), jnp.full(n_p, is_pulses)])
-    sine_mask = jnp.concatenate([jnp.full(n_sin, is_sines), jnp.full(n_noi, is_noise)])
+
     return CompositeDisturbance(
         gain=gain,
         cos_amp=jnp.where(is_paper, paper.cos_amp, zero),
@@ -335,10 +369,10 @@ def draw_disturbance(
         pulse_start=jnp.concatenate([paper.pulse_start, ps]),
         pulse_width=jnp.concatenate([paper.pulse_width, pw]),
         pulse_amp=jnp.where(pulse_mask, jnp.concatenate([paper.pulse_amp, pa]), zero),
-        sine_amp=jnp.where(sine_mask, jnp.concatenate([sa, na]), zero),
-        sine_omega=jnp.concatenate([so, no]),
-        sine_phase=jnp.concatenate([sp, nph]),
-    )
+        sine_amp=jnp.where(is_sines, sa, zero), sine_omega=so, sine_phase=sp,
+        noise_cos=jnp.where(is_noise, xy[0], zero), noise_sin=jnp.where(is_noise, xy[1], zero),
+        noise_cutoff=float(fam.noise_cutoff),
+    )  # fmt: skip
 
 
 def _set_table(sets, source, dtype) -> Array:
@@ -358,7 +392,10 @@ def plant_vector(P: PlantParams) -> Array:
 
 def draw_plant(key: Array, unc: PlantUncertainty, base: PlantParams) -> tuple[PlantParams, Array]:
     """The true plant (set choice, then ±``relative`` uniform factors) and the set's nominal
-    values (for ``model_follows_set``), both as ``PlantParams``/vector."""
+    values (for ``model_follows_set``), both as ``PlantParams``/vector. Around any other plant
+    (a fit's): ``fit_plants.draw_fitted_plant`` and no nominal (``None``)."""
+    if not (is_classical(base) and isinstance(unc, PlantUncertainty)):
+        return draw_fitted_plant(key, unc, base), None
     dtype = jnp.result_type(base.A)
     u = jax.random.uniform(key, (len(PHYSICAL_NAMES) + 1,), dtype)
     if unc.sets:
@@ -384,7 +421,7 @@ def draw(key: Array, dist: ScenarioDistribution, params: LoopParams, scenario: S
     delay (``delay_max > 0`` only) from ``fold_in(key, DELAY_STREAM)``, so that the other draws
     are unchanged by it. Pure and traceable (vmap it, or use ``draw_batch``).
     """
-    dtype = jnp.result_type(params.plant.A)
+    dtype = plant_dtype(params.plant)
     k_d, k_p, k_e, k_n = jax.random.split(key, 4)
     if dist.disturbance.kind == "fixed":
         disturbance = scenario.disturbance
@@ -448,7 +485,7 @@ def draw_bytes(dist: ScenarioDistribution, params: LoopParams, scenario: Scenari
 def noise_sequence(d: Draw, n_samples: int) -> Array:
     """The whole noise sequence of a draw, shape ``(n_samples,)``: the ``noise`` argument of
     ``simulate`` that reproduces what the sweep engine computed online."""
-    dtype = jnp.result_type(d.params.plant.A)
+    dtype = plant_dtype(d.params.plant)
     ns = jnp.arange(n_samples)
     return jax.vmap(lambda n: measurement_noise(d.noise_key, d.noise_std, n, dtype))(ns)
 

@@ -41,6 +41,7 @@ import numpy as np
 from jax.sharding import Mesh
 
 from piezojax import limits
+from piezojax._xla import cache as compile_cache
 from piezojax.sim.loop import LoopParams, Scenario
 from piezojax.sim.metrics import METRIC_NAMES
 from piezojax.sim.run import online_metrics
@@ -54,6 +55,7 @@ from piezojax.studies.chunks import (
     put_indices,
     result_bytes_per_scenario,
 )
+from piezojax.studies.fit_plants import plant_dtype
 from piezojax.studies.grid import (
     CONDITION_NAMES,
     GRID_SECTIONS,
@@ -66,6 +68,7 @@ from piezojax.studies.grid import (
     with_max_delay,
 )
 from piezojax.studies.memory import bytes_per_scenario, gradient_bytes
+from piezojax.studies.scenarios import noise_sequence
 from piezojax.studies.summaries import (
     QUANTILES,
     SweepResult,
@@ -79,7 +82,8 @@ __all__ = [
     "CONDITION_NAMES", "GRID_SECTIONS", "METRIC_NAMES", "QUANTILES", "SweepResult", "SweepSpec",
     "batch_mesh", "bytes_per_scenario", "check_grid_name", "check_sweep_size", "chunk_size",
     "design_conditions", "evaluate_one", "gradient_bytes", "make_chunk_fn", "online_metrics",
-    "probability_map", "reproduce", "result_bytes_per_scenario", "run_sweep", "scenario_draw",
+    "probability_map", "replay", "reproduce", "result_bytes_per_scenario", "run_sweep",
+    "scenario_draw",
     "summarize", "summarize_group", "wilson_interval", "with_max_delay",
 ]  # fmt: skip
 
@@ -114,12 +118,12 @@ def run_sweep(
     if mesh == "auto":
         mesh = batch_mesh() if len(jax.devices()) > 1 else None
     n_dev = 1 if mesh is None else mesh.devices.size
-    itemsize = jnp.dtype(jnp.result_type(params.plant.A)).itemsize
+    itemsize = jnp.dtype(plant_dtype(params.plant)).itemsize
     n_total = spec.n_scenarios if limit is None else min(limit, spec.n_scenarios)
     C = chunk_size(settings, spec, itemsize, n_dev)
     C = min(C, int(math.ceil(max(n_total, 1) / n_dev) * n_dev))
     check_sweep_size(spec, n_total, C * bytes_per_scenario(settings, spec, itemsize))
-    cells = np.asarray(spec.cell_values(), jnp.result_type(params.plant.A))
+    cells = np.asarray(spec.cell_values(), plant_dtype(params.plant))
     # host (NumPy) leaves: replicated inputs of the sharded function on every process
     params, scenario = jax.tree.map(np.asarray, (params, scenario))
     t0 = time.perf_counter()
@@ -129,7 +133,10 @@ def run_sweep(
     compiled = _COMPILED.get(cache_key)
     if compiled is None:
         fn = make_chunk_fn(spec, settings, mesh)
-        compiled = fn.lower(first, params, scenario, cells).compile()
+        # kept whole in the persistent cache where the CLI turned it on (piezojax._xla.cache):
+        # a rerun with other values loads it without tracing the vmapped loop again
+        compiled = compile_cache.compiled(fn, (first, params, scenario, cells), name="sweep",
+                                          static=(spec, settings, C, mesh is None))  # fmt: skip
         if len(_COMPILED) > 16:
             _COMPILED.clear()
         _COMPILED[cache_key] = compiled
@@ -168,3 +175,27 @@ def run_sweep(
     for k in (*sorted(drawn), *METRIC_NAMES, *CONDITION_NAMES):
         columns[k] = cols[k]
     return SweepResult(spec, columns, wall, compile_time, n_dev, C, settings.t_end)
+
+
+def replay(spec: SweepSpec, params: LoopParams, scenario: Scenario, settings: SimSettings,
+           indices, save: tuple[str, ...] = ("t", "e", "delta")) -> dict[str, np.ndarray]:  # fmt: skip
+    """The signals ``save`` of the sweep's scenarios ``indices`` (each as ``reproduce`` and
+    ``simulate`` give it, shape ``(len(indices), n_samples)``), in one vmapped program kept in
+    the persistent compilation cache where it is on (``piezojax._xla.cache.compiled``)."""
+    from piezojax.sim.run import simulate
+
+    s = with_max_delay(settings, spec).replace(save=tuple(save))
+    dtype = plant_dtype(params.plant)
+    cells = np.asarray(spec.cell_values(), dtype)
+    idx = np.asarray(indices, np.int32)
+    params, scenario = jax.tree.map(np.asarray, (params, scenario))
+
+    def one(i, params, scenario, cells):
+        d = scenario_draw(spec.seed, i, spec, params, scenario, s, cells)
+        noise = noise_sequence(d, s.n_steps + 1) if spec.noise_active else None
+        return simulate(d.params, d.scenario, s, noise, check=False, delay=d.delay).signals
+
+    fn = jax.jit(jax.vmap(one, in_axes=(0, None, None, None)))
+    run = compile_cache.compiled(fn, (idx, params, scenario, cells), name="sweep_replay",
+                                 static=(spec, s))  # fmt: skip
+    return jax.tree.map(np.asarray, run(idx, params, scenario, cells))

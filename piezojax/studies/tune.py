@@ -38,6 +38,7 @@ from piezojax.gradients.strategy import Strategy
 from piezojax.sim.loop import LoopParams, Scenario
 from piezojax.sim.run import AUTO, simulate
 from piezojax.sim.settings import SimSettings
+from piezojax.studies.fit_plants import plant_dtype
 from piezojax.studies.gains import GainMap, gain_values
 from piezojax.studies.memory import gradient_bytes
 from piezojax.studies.objective import (
@@ -150,7 +151,7 @@ def check_tune_size(spec: TuneSpec, params: LoopParams, scenario: Scenario,
     indices), the gradient of a minibatch (``tune.batch``: ``studies.memory.gradient_bytes`` per
     scenario) and the history (``tune.iterations``: 4 entries per iteration, 3 and a gain
     vector per validation, 64 bytes each as Python objects and in ``tune.json``)."""
-    itemsize = jnp.dtype(jnp.result_type(params.plant.A)).itemsize
+    itemsize = jnp.dtype(plant_dtype(params.plant)).itemsize
     s = with_delay(settings, spec)
     per_draw = draw_bytes(spec.distribution, params, scenario, s.t_end)
     sizes = {name: spec.set_size(name) * _set_bytes(spec, name, per_draw) for name in sets}
