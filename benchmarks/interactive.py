@@ -7,7 +7,7 @@ float64, Dormand-Prince 5, dt = 1 ms, 10 s scenarios:
    float64) and of the mixed family (``configs/sweep_families.toml``), ``--draws`` each: the
    scenario-seconds per second of the compute (``summary.json``'s
    ``scenario_seconds_per_second``, compile excluded) and their ratio, mixed / paper.
-2. **Reruns.** With a persistent compilation cache in a directory made for this run: the paper
+2. **Reruns.** With a persistent compilation cache in an empty directory made for it: the paper
    family sweep at 1000 draws and ``piezojax simulate configs/paper.toml``, each run twice (the
    first fills the cache, the second is the rerun a user sees), and once more with
    ``--no-compile-cache`` (the baseline: what every run cost before the cache). For each: the
@@ -94,7 +94,7 @@ def main(argv=None) -> int:
         for name, cfg in (("paper", "sweep_throughput.toml"), ("mixed", "sweep_families.toml")):
             path = _config(tmp, cfg, args.draws)
             r = _run(["sweep", path, "--no-progress", "--no-figures"], tmp / name,
-                     "summary.json", cache)  # fmt: skip
+                     "summary.json", cache / "signals")  # fmt: skip
             fam[name] = dict(scenario_seconds_per_second=r["run"]["scenario_seconds_per_second"],
                              wall_time_s=r["run"]["wall_time_s"], draws=args.draws)  # fmt: skip
         fam["ratio"] = (fam["mixed"]["scenario_seconds_per_second"]
@@ -108,9 +108,9 @@ def main(argv=None) -> int:
         )  # fmt: skip
         jax_version = None
         for name, (cmd, summary) in commands.items():
-            cold = _run(cmd, tmp / f"{name}_cold", summary, cache)
+            cold = _run(cmd, tmp / f"{name}_cold", summary, cache / name)  # an empty cache
             jax_version = cold["run"].get("jax_version", jax_version)
-            warm = _best([_run(cmd, tmp / f"{name}_warm", summary, cache)
+            warm = _best([_run(cmd, tmp / f"{name}_warm", summary, cache / name)
                           for _ in range(args.repeats)])  # fmt: skip
             off = _run(cmd, tmp / f"{name}_off", summary, None)
             res[name] = {k: {kk: vv for kk, vv in v.items() if kk != "run"}
