@@ -157,13 +157,23 @@ def warm_up_figures(args: argparse.Namespace) -> None:
     if getattr(args, "no_figures", True):
         return
 
+    from piezojax.plots import WARMING  # no matplotlib yet
+
+    WARMING.acquire()  # before the thread starts: no real figure can begin before it is done
+
     def work() -> None:
-        with contextlib.suppress(Exception):
-            from piezojax.plots import render
+        try:
+            with contextlib.suppress(Exception):
+                from piezojax.plots import render
 
-            render.warm_up()
+                render.warm_up()
+        finally:
+            WARMING.release()
 
-    threading.Thread(target=work, name=f"{PROG}-figures-warm-up", daemon=True).start()
+    try:
+        threading.Thread(target=work, name=f"{PROG}-figures-warm-up", daemon=True).start()
+    except RuntimeError:  # no thread to be had: draw without the warm-up
+        WARMING.release()
 
 
 def start_compile_cache(args: argparse.Namespace) -> None:

@@ -26,6 +26,7 @@ from matplotlib.figure import Figure
 from matplotlib.transforms import Bbox
 
 from piezojax import io
+from piezojax.plots import WARMING
 
 #: Default figure size [in] and resolution [dpi].
 FIGSIZE = (8.0, 4.5)
@@ -100,6 +101,8 @@ def new_figure(
     ``layout="constrained"`` keeps matplotlib's constrained layout for a figure whose labels
     cannot be sized in advance.
     """
+    with WARMING:  # a warm-up still drawing in its thread holds the fonts: wait for it
+        pass
     if layout not in ("fixed", "constrained"):
         raise ValueError(f"layout must be 'fixed' or 'constrained', got {layout!r}")
     if figsize is None:
@@ -283,10 +286,13 @@ def save_figure(fig: Figure, path: str | os.PathLike) -> pathlib.Path:
 def warm_up() -> None:
     """Draw a throwaway figure into memory: loads the fonts and builds matplotlib's mathtext
     parser, the fixed costs of a process's first figure (the CLI does this in a background
-    thread while it parses and compiles, ``piezojax.cli.common.warm_up_figures``)."""
+    thread while it parses and compiles, holding ``piezojax.plots.WARMING``:
+    ``piezojax.cli.common.warm_up_figures``)."""
     import io as _io
 
-    fig, ax = new_figure()
+    fig = Figure(figsize=FIGSIZE, dpi=DPI)
+    FigureCanvasAgg(fig)
+    ax = fig.subplots()
     ax.plot([0.0, 1.0], [0.0, 1.0], label=r"$\hat f$")
     ax.set_xlabel("t [s]")
     ax.set_ylabel(r"$f - f^d$ [mN]")
