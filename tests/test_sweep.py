@@ -39,6 +39,7 @@ from piezojax.studies.sweep import (
     evaluate_one,
     online_metrics,
     probability_map,
+    replay,
     reproduce,
     result_bytes_per_scenario,
     run_sweep,
@@ -198,6 +199,23 @@ def test_reproduce_matches_the_row(sweep_config, chunked):
     want = chunked.columns["max_abs_e"][i]
     rtol = growth * rounding_rtol(config.settings)
     np.testing.assert_allclose(float(m["max_abs_e"]), want, rtol=rtol)
+
+
+def test_replay_equals_reproduce_then_simulate(sweep_config, chunked):
+    """The sweep's figures replay its worst scenarios in one vmapped program (``replay``): each
+    row equals ``reproduce`` + ``simulate`` of that index, to the tolerance of the test above."""
+    config, spec = sweep_config
+    worst = np.argsort(-chunked.columns["max_abs_e"])[:2]
+    got = replay(spec, config.params, config.scenario, config.settings, worst)
+    for j, i in enumerate(worst):
+        d, noise = reproduce(spec, config.params, config.scenario, config.settings, int(i))
+        e = np.asarray(simulate(d.params, d.scenario, config.settings, noise, check=False)["e"])
+        eta = 1e-7 * np.max(np.abs(e))
+        sc = dataclasses.replace(d.scenario, f0=d.scenario.f0 + eta)
+        moved = np.asarray(simulate(d.params, sc, config.settings, noise, check=False)["e"])
+        growth = max(1.0, float(np.max(np.abs(moved - e))) / eta)
+        tol = growth * rounding_rtol(config.settings) * np.max(np.abs(e))
+        np.testing.assert_allclose(got["e"][j], e, rtol=0, atol=tol)
 
 
 def test_chunk_size_from_memory_budget_is_horizon_independent(sweep_config):

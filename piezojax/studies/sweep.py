@@ -68,7 +68,6 @@ from piezojax.studies.grid import (
     with_max_delay,
 )
 from piezojax.studies.memory import bytes_per_scenario, gradient_bytes
-from piezojax.studies.scenarios import noise_sequence
 from piezojax.studies.summaries import (
     QUANTILES,
     SweepResult,
@@ -185,17 +184,14 @@ def replay(spec: SweepSpec, params: LoopParams, scenario: Scenario, settings: Si
     from piezojax.sim.run import simulate
 
     s = with_max_delay(settings, spec).replace(save=tuple(save))
-    dtype = plant_dtype(params.plant)
-    cells = np.asarray(spec.cell_values(), dtype)
     idx = np.asarray(indices, np.int32)
     params, scenario = jax.tree.map(np.asarray, (params, scenario))
 
-    def one(i, params, scenario, cells):
-        d = scenario_draw(spec.seed, i, spec, params, scenario, s, cells)
-        noise = noise_sequence(d, s.n_steps + 1) if spec.noise_active else None
+    def one(i, params, scenario):
+        d, noise = reproduce(spec, params, scenario, s, i)
         return simulate(d.params, d.scenario, s, noise, check=False, delay=d.delay).signals
 
-    fn = jax.jit(jax.vmap(one, in_axes=(0, None, None, None)))
-    run = compile_cache.compiled(fn, (idx, params, scenario, cells), name="sweep_replay",
+    fn = jax.jit(jax.vmap(one, in_axes=(0, None, None)))
+    run = compile_cache.compiled(fn, (idx, params, scenario), name="sweep_replay",
                                  static=(spec, s))  # fmt: skip
-    return jax.tree.map(np.asarray, run(idx, params, scenario, cells))
+    return jax.tree.map(np.asarray, run(idx, params, scenario))
