@@ -190,21 +190,25 @@ class OutputDir:
         self.target = check_output_target(path, force, inputs)
         self.force = force
         parent = self.target.parent
-        try:
-            parent.mkdir(parents=True, exist_ok=True)
-            staging = tempfile.mkdtemp(
-                prefix=f".{self.target.name}.", suffix=STAGING_SUFFIX, dir=parent
-            )
-        except OSError as err:
-            raise OutputExistsError(
-                f"cannot write the output directory {path} ({err.strerror or err} in {parent}); "
-                "choose a writable --out"
-            ) from None
-        self.path = pathlib.Path(staging)
+        # made and registered under the lock that discard_all holds, so that a Ctrl-C can never
+        # fall between the mkdtemp and the registration and leave an unregistered staging dir
+        with _LOCK:
+            if _CLOSING.is_set():
+                raise KeyboardInterrupt
+            try:
+                parent.mkdir(parents=True, exist_ok=True)
+                staging = tempfile.mkdtemp(
+                    prefix=f".{self.target.name}.", suffix=STAGING_SUFFIX, dir=parent
+                )
+            except OSError as err:
+                raise OutputExistsError(
+                    f"cannot write the output directory {path} ({err.strerror or err} in "
+                    f"{parent}); choose a writable --out"
+                ) from None
+            self.path = pathlib.Path(staging)
+            _OPEN.add(self)
         os.chmod(self.path, 0o777 & ~_UMASK)  # mkdtemp makes 0700; give the usual permissions
         (self.path / MARKER).write_text(MARKER_TEXT + note)
-        with _LOCK:
-            _OPEN.add(self)
 
     def __truediv__(self, name: str) -> pathlib.Path:
         return self.path / name

@@ -2,11 +2,13 @@
 at all, an unwritable ``--out`` fails before the work, and Ctrl-C at any moment exits 130 with
 one line and leaves nothing behind (issue: data safety)."""
 
+import contextlib
 import os
 import pathlib
 import signal
 import subprocess
 import sys
+import threading
 import time
 
 import pytest
@@ -92,6 +94,34 @@ def test_staged_output_commits_whole_and_discards_cleanly(tmp_path):
     io.discard_all()
     assert sorted(p.name for p in out.iterdir()) == [MARKER, "b.txt"]
     assert leftovers(tmp_path) == []
+
+
+def test_ctrl_c_just_after_the_staging_directory_is_made_removes_it(tmp_path, monkeypatch):
+    # The Ctrl-C handler (another thread) runs discard_all while the staging directory has just
+    # been made: it must still find it, whatever the worker does next.
+    made = []
+    real_mkdtemp = io.tempfile.mkdtemp
+
+    def mkdtemp_then_interrupt(*args, **kwargs):
+        path = real_mkdtemp(*args, **kwargs)
+        handler = threading.Thread(target=io.discard_all, kwargs={"closing": True})
+        handler.start()
+        handler.join(0.2)  # done by now unless it waits for the registration
+        made.append(handler)
+        return path
+
+    monkeypatch.setattr(io.tempfile, "mkdtemp", mkdtemp_then_interrupt)
+    try:
+        with contextlib.suppress(OSError):  # the marker's write may find the directory gone
+            OutputDir(tmp_path / "out")
+        made[0].join()
+        assert leftovers(tmp_path) == []
+        with pytest.raises(KeyboardInterrupt):  # and, the process ending, nothing more is made
+            OutputDir(tmp_path / "again")
+        assert leftovers(tmp_path) == []
+    finally:
+        io._CLOSING.clear()
+        io._DISCARDED.clear()
 
 
 def test_unwritable_location_fails_before_the_work(tmp_path):
