@@ -196,11 +196,17 @@ def test_sweep_on_unwritable_location_fails_before_running(tmp_path, monkeypatch
     assert_one_error_line(stderr, "cannot write")
 
 
+def _default_sigint() -> None:
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def _interrupt_when(cmd: list[str], parent: pathlib.Path, ready, limit: float = 120.0):
     """Start ``cmd``, send SIGINT as soon as ``ready()`` holds, return (rc, stderr)."""
     env = dict(os.environ, PYTHONUNBUFFERED="1")
+    # SIGINT's default action in the child even where this run inherited it ignored (a suite
+    # started in the background by a non-interactive shell), as a user's terminal gives it
     proc = subprocess.Popen(cmd, cwd=parent, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True, env=env)  # fmt: skip
+                            text=True, env=env, preexec_fn=_default_sigint)  # fmt: skip
     t0 = time.monotonic()
     try:
         while not ready():
