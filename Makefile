@@ -20,17 +20,23 @@ STAMP_OLDEST := $(VENV_OLDEST)/.installed
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
-	$(PY) -m pip install --quiet --disable-pip-version-check -e ".[test,docs]"
+	$(PY) -m pip install --quiet --disable-pip-version-check -e ".[test]"
 	touch $(STAMP)
+
+# the docs extra (mkdocs-material, mkdocstrings): a third of the install's time, so only for
+# the targets that build the site (make docs, and test-slow's mkdocs build --strict)
+DOCS_STAMP := $(VENV)/.installed-docs
+$(DOCS_STAMP): $(STAMP)
+	$(PY) -m pip install --quiet --disable-pip-version-check -e ".[test,docs]"
+	touch $(DOCS_STAMP)
 
 demo: $(STAMP)
 	$(PY) experiments/reproduce_paper.py --out results/paper --force
 
-# the suite's tests/test_docs.py builds the site with mkdocs build --strict (make docs does too)
 test: $(STAMP) lint
 	$(PY) -m pytest -q $(XDIST)
 
-test-slow: $(STAMP)
+test-slow: $(DOCS_STAMP)
 	PIEZOJAX_TEST_FAST_COMPILE=0 $(PY) -m pytest -q $(XDIST) -m slow
 
 $(STAMP_OLDEST): pyproject.toml tools/oldest_constraints.py
@@ -52,7 +58,7 @@ lint: $(STAMP)
 	$(VENV)/bin/ruff check piezojax tests experiments tools benchmarks
 	$(VENV)/bin/ruff format --check piezojax tests experiments tools benchmarks
 
-docs: $(STAMP)
+docs: $(DOCS_STAMP)
 	NO_MKDOCS_2_WARNING=1 $(VENV)/bin/mkdocs build --strict --quiet --site-dir site
 
 bench: $(STAMP)

@@ -181,6 +181,7 @@ def test_examples_run(pages, tmp_path):
     )
 
 
+@pytest.mark.slow
 def test_site_builds_strict(tmp_path):
     """``mkdocs build --strict`` passes: every page, link, anchor and API entry resolves."""
     for module in ("mkdocs", "material", "mkdocstrings", "mkdocstrings_handlers.python"):

@@ -168,7 +168,7 @@ def _bw_reference_rate(c, kind):
     return {n: float(getattr(c, n)) for n in ("a1", "a2", "a3", "a4", "a5")}, rate
 
 
-@pytest.mark.parametrize("kind", ["creep", "two_pole"])
+@pytest.mark.parametrize("kind", ["creep", pytest.param("two_pole", marks=pytest.mark.slow)])
 def test_creep_and_two_pole_plants_match_solve_ivp(kind):
     """As the PI test: Ts = 10 ms, DOPRI5 substeps, 2 s, the observer's model without Gamma, the
     plant's Bouc-Wen loop form without g (no |.| kink inside an interval: analytic, v held)."""

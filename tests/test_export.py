@@ -401,6 +401,7 @@ def test_force_replaces_an_export(exported, tmp_path):
     assert not (copy / "stale.txt").exists() and (copy / "piezo_controller.c").is_file()
 
 
+@pytest.mark.slow
 def test_ctrl_c_exits_130_and_leaves_nothing(tmp_path):
     """Interrupted while it works (the staging directory exists): exit 130, one line, no
     DIR and no staging directory left."""

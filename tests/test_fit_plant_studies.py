@@ -289,6 +289,7 @@ def attack_of(tmp_path, template):
     return cfg, spec
 
 
+@pytest.mark.slow
 def test_random_search_attack_on_a_fitted_plant(tmp_path, template):
     """An attack config takes a fitted plant (the attack shapes the disturbance; the plant
     stays fixed, so nothing of it is refused): the random search runs on a Prandtl–Ishlinskii

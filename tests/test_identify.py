@@ -253,6 +253,7 @@ GAUGED = Model(
 )  # fmt: skip
 
 
+@pytest.mark.slow
 def test_a_gauge_left_free_is_reported():
     t = np.arange(0, 5.0, 1e-2)
     u = np.sin(3 * t) + np.sin(0.7 * t)

@@ -47,6 +47,7 @@ def test_plot_simulation_writes_pngs(short_run, tmp_path):
     assert sorted(p.name for p in (tmp_path / "run").iterdir()) == sorted(names)
 
 
+@pytest.mark.slow
 def test_plot_simulation_skips_saturations_for_baselines(tmp_path):
     params = LoopParams.create(parameter_set(1), controller=ControllerGains.create("pi_ff"))
     scenario = Scenario.create(Squdel.create(), PaperDisturbance.create(3.0))

@@ -71,7 +71,7 @@ def _bound(d, t, dtype):
     return eps * abs(float(d.gain)) * max(c, 1.0) * (2 * (1 + th) + 3 * K + 8)
 
 
-@pytest.mark.parametrize("dtype", [jnp.float64, jnp.float32])
+@pytest.mark.parametrize("dtype", [jnp.float64, pytest.param(jnp.float32, marks=pytest.mark.slow)])
 @pytest.mark.parametrize("kind", FAMILIES)
 def test_grid_equals_direct(kind, dtype):
     """Blocks as ``drive`` evaluates them (tables; the last block ends at the horizon, its

@@ -201,6 +201,7 @@ def test_reproduce_matches_the_row(sweep_config, chunked):
     np.testing.assert_allclose(float(m["max_abs_e"]), want, rtol=rtol)
 
 
+@pytest.mark.slow
 def test_replay_equals_reproduce_then_simulate(sweep_config, chunked):
     """The sweep's figures replay its worst scenarios in one vmapped program (``replay``): each
     row equals ``reproduce`` + ``simulate`` of that index, to the tolerance of the test above."""

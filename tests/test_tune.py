@@ -416,6 +416,7 @@ def test_seeds_budgets_and_sizes_that_cannot_run_are_refused():
     assert msg.startswith("'tune.iterations' = 1000000000000") and "use fewer iterations" in msg
 
 
+@pytest.mark.slow
 def test_a_long_tuning_run_says_how_long(problem, tuner):
     config, spec, _ = problem
     short = dataclasses.replace(spec, iterations=3)
