@@ -20,9 +20,12 @@ STAMP_OLDEST := $(VENV_OLDEST)/.installed
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
-	$(PY) -m pip install --quiet --disable-pip-version-check -e ".[test]"
+	$(PY) -m pip install --quiet --disable-pip-version-check --no-compile -e ".[test]"
+	$(PY) -m compileall -q -j 0 -x '/tests?/' "$$($(PY) -c 'import sysconfig; print(sysconfig.get_path("purelib"))')" >/dev/null
 	touch $(STAMP)
 
+# pip byte-compiles every file of every wheel, one at a time; compileall skips the packages'
+# own test suites and uses every core (7 s of the 40 s install on two cores)
 # the docs extra (mkdocs-material, mkdocstrings): a third of the install's time, so only for
 # the targets that build the site (make docs, and test-slow's mkdocs build --strict)
 DOCS_STAMP := $(VENV)/.installed-docs
