@@ -6,6 +6,7 @@ import argparse
 import json
 import os
 import pathlib
+import shutil
 import subprocess
 import sys
 import warnings
@@ -67,6 +68,10 @@ def test_a_rerun_hits_the_cache_and_a_corrupted_one_compiles_again(tmp_path):
     store = tmp_path / "cache"
     first = cli("simulate", cfg, "--out", tmp_path / "a", "--no-figures", cache_dir=store)
     assert first.returncode == 0, first.stderr
+    # without piezojax's own entries, the next run finds the machine code in JAX's cache: what
+    # it keeps must still be a whole executable (XLA:CPU re-serializes a loaded one without
+    # some kernels), which the run after it loads (below, "c")
+    shutil.rmtree(store / "piezojax-executables")
     # a new value (not a new shape): the same programs
     cfg2 = short(tmp_path, PAPER, ("k1 = 120.0", "k1 = 130.0"), name="k1.toml")
     second = cli("simulate", cfg2, "--out", tmp_path / "b", "--no-figures", cache_dir=store)
@@ -74,25 +79,33 @@ def test_a_rerun_hits_the_cache_and_a_corrupted_one_compiles_again(tmp_path):
     assert first.stderr == second.stderr == ""
     r1, r2 = run_block(tmp_path / "a", "metrics.json"), run_block(tmp_path / "b", "metrics.json")
     assert r1["compile_cache"]["dir"] == str(store) and not r1["compile_cache"]["hit"]
-    assert r2["compile_cache"]["hit"] and r2["compile_cache"]["hits"] >= 1
+    assert r2["compile_cache"]["hits"] >= 1  # JAX's entries; the loop itself compiled afresh
     check_timings(r1["timings"])
     check_timings(r2["timings"])
     csv = [(tmp_path / o / "trajectory.csv").read_bytes() for o in "ab"]
     assert csv[0] != csv[1]  # the new gain was used
     assert not list((tmp_path / "a").glob("*.png"))  # --no-figures
 
+    # the first config again, a new value after "b": every program from the cache
+    again = cli("simulate", cfg, "--out", tmp_path / "c", "--no-figures", cache_dir=store)
+    assert again.returncode == 0 and again.stderr == "", again.stderr
+    r3 = run_block(tmp_path / "c", "metrics.json")
+    assert r3["compile_cache"]["hit"] and r3["compile_cache"]["hits"] >= 1
+    check_timings(r3["timings"])
+    assert (tmp_path / "c" / "trajectory.csv").read_bytes() == csv[0]
+
     # every entry, JAX's and piezojax's, truncated: compiled again, the same bytes
     entries = [p for p in store.rglob("*") if p.is_file()]
-    assert any(p.suffix == ".pkl" for p in entries) and any(
+    assert any(p.suffix == ".xla" for p in entries) and any(
         p.name.endswith("-cache") for p in entries
     )
     for p in entries:
         p.write_bytes(p.read_bytes()[:17])
-    third = cli("simulate", cfg, "--out", tmp_path / "c", "--no-figures", cache_dir=store)
+    third = cli("simulate", cfg, "--out", tmp_path / "d", "--no-figures", cache_dir=store)
     assert third.returncode == 0, third.stderr
     lines = third.stderr.strip().splitlines()
     assert len(lines) == 1 and "compilation cache failed" in lines[0], lines
-    assert (tmp_path / "c" / "trajectory.csv").read_bytes() == csv[0]
+    assert (tmp_path / "d" / "trajectory.csv").read_bytes() == csv[0]
 
 
 @pytest.mark.slow
@@ -108,7 +121,7 @@ def test_a_sweep_rerun_hits_the_cache_and_gives_the_same_bytes(tmp_path):
     check_timings(r2["timings"])
     assert (outs[0] / "sweep.csv").read_bytes() == (outs[1] / "sweep.csv").read_bytes()
     assert (outs[1] / "worst.png").is_file()
-    assert list((store / "piezojax-executables").glob("sweep-*.pkl"))
+    assert list((store / "piezojax-executables").glob("sweep-*.xla"))
 
 
 @pytest.mark.parametrize(("flag", "env", "enabled"), [(False, "", True), (False, "0", True),
@@ -157,7 +170,7 @@ def test_a_stored_program_equals_the_direct_one(tmp_path, monkeypatch):
     f = jax.jit(_program)
     args = (jnp.linspace(-1.0, 2.0, 7), jnp.asarray(0.5))
     made = cache.compiled(f, args, name="t", static="v1")
-    assert len(list(tmp_path.glob("t-*.pkl"))) == 1
+    assert len(list(tmp_path.glob("t-*.xla"))) == 1
     monkeypatch.setattr(cache, "_loaded", {})  # as a new process would
     loaded = cache.compiled(f, args, name="t", static="v1")
     other = (jnp.linspace(0.0, 3.0, 7), jnp.asarray(-2.0))  # new values, the same program
@@ -167,7 +180,7 @@ def test_a_stored_program_equals_the_direct_one(tmp_path, monkeypatch):
             for k in want:
                 np.testing.assert_array_equal(np.asarray(got[k]), np.asarray(want[k]))
     cache.compiled(f, (jnp.zeros(8), jnp.asarray(1.0)), name="t", static="v1")  # a new shape
-    assert len(list(tmp_path.glob("t-*.pkl"))) == 2
+    assert len(list(tmp_path.glob("t-*.xla"))) == 2
 
 
 def test_a_full_disk_leaves_the_program_working(tmp_path, monkeypatch):

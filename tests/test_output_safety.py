@@ -196,17 +196,18 @@ def test_sweep_on_unwritable_location_fails_before_running(tmp_path, monkeypatch
     assert_one_error_line(stderr, "cannot write")
 
 
-def _default_sigint() -> None:
-    signal.signal(signal.SIGINT, signal.SIG_DFL)
+#: Runs its arguments with SIGINT's default action (an exec keeps it), even where this run
+#: inherited it ignored (a suite started in the background by a non-interactive shell), as a
+#: user's terminal gives it. (Not ``preexec_fn``: a fork of the multithreaded test process.)
+DEFAULT_SIGINT = [sys.executable, "-c", "import os, signal, sys; "
+                  "signal.signal(signal.SIGINT, signal.SIG_DFL); os.execv(sys.argv[1], sys.argv[1:])"]  # fmt: skip
 
 
 def _interrupt_when(cmd: list[str], parent: pathlib.Path, ready, limit: float = 120.0):
     """Start ``cmd``, send SIGINT as soon as ``ready()`` holds, return (rc, stderr)."""
     env = dict(os.environ, PYTHONUNBUFFERED="1")
-    # SIGINT's default action in the child even where this run inherited it ignored (a suite
-    # started in the background by a non-interactive shell), as a user's terminal gives it
-    proc = subprocess.Popen(cmd, cwd=parent, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True, env=env, preexec_fn=_default_sigint)  # fmt: skip
+    proc = subprocess.Popen([*DEFAULT_SIGINT, *cmd], cwd=parent, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, env=env)  # fmt: skip
     t0 = time.monotonic()
     try:
         while not ready():

@@ -26,11 +26,11 @@ a run's compile time, ``CacheEvents.compile_seconds``).
 
 from __future__ import annotations
 
-import dataclasses
 import hashlib
 import os
 import pathlib
 import pickle
+import platform
 import re
 import tempfile
 import threading
@@ -40,6 +40,8 @@ import warnings
 import jax
 import jaxlib
 import numpy as np
+from jax.experimental import serialize_executable
+from jax.experimental.compilation_cache import compilation_cache as _jax_cache
 
 #: Environment variables: turn the CLI's cache off; put it somewhere else.
 ENV_DISABLE = "PIEZOJAX_NO_COMPILE_CACHE"
@@ -127,6 +129,7 @@ def disable_compile_cache() -> None:
 # Whole executables: a second run skips tracing and lowering too
 
 _source_digest: str | None = None
+_host_cpu: str | None = None
 _loaded: dict = {}  # the programs ``compiled`` loaded or made in this process, by key
 
 
@@ -149,17 +152,38 @@ def _aval(x) -> tuple:
             bool(getattr(x, "weak_type", False)))  # fmt: skip
 
 
+def host_cpu() -> str:
+    """The host CPU's model and instruction-set flags (``/proc/cpuinfo``; elsewhere the
+    platform's processor): XLA:CPU compiles for the host, so a kept executable must not be
+    loaded on another CPU (a home directory shared by a cluster's nodes)."""
+    global _host_cpu
+    if _host_cpu is None:
+        found = {}
+        try:
+            with open("/proc/cpuinfo", encoding="utf-8", errors="replace") as f:
+                for line in f:
+                    k, _, v = line.partition(":")
+                    k = k.strip()
+                    if k in ("model name", "flags", "Features", "CPU part") and k not in found:
+                        found[k] = " ".join(sorted(v.split()))
+        except OSError:
+            pass
+        _host_cpu = repr(sorted(found.items())) if found else (
+            f"{platform.machine()} {platform.processor()}")  # fmt: skip
+    return _host_cpu
+
+
 def executable_key(name: str, static, args: tuple) -> str:
     """The key of ``name``'s program for ``args``: the static description ``static`` (its repr),
     the arguments' tree, shapes, dtypes and weak types, the JAX/jaxlib versions, piezojax's
-    source, ``XLA_FLAGS``, float64 and the devices."""
+    source, ``XLA_FLAGS``, float64, the devices and the host CPU (``host_cpu``)."""
     leaves, tree = jax.tree.flatten(args)
     devices = jax.devices()
     material = repr((
         name, static, str(tree), [_aval(x) for x in leaves], jax.__version__,
         jaxlib.__version__, source_digest(), os.environ.get("XLA_FLAGS", ""),
         bool(jax.config.jax_enable_x64), devices[0].platform,
-        tuple(d.device_kind for d in devices), jax.process_count(),
+        tuple(d.device_kind for d in devices), jax.process_count(), host_cpu(),
     ))  # fmt: skip
     return hashlib.sha256(material.encode()).hexdigest()
 
@@ -167,15 +191,17 @@ def executable_key(name: str, static, args: tuple) -> str:
 def compiled(jitted, args: tuple, *, name: str, static, kwargs: dict | None = None):
     """``jitted`` compiled for ``args`` (and the static ``kwargs``), as a function of arguments
     of the same structure, shapes and dtypes; kept in the cache directory once
-    ``enable_compile_cache`` has run, so that a later process loads the traced and lowered
-    program instead of tracing the loop again (the key: ``executable_key``; ``static``
-    describes what the trace depends on beyond ``args``, e.g. closed-over settings).
+    ``enable_compile_cache`` has run, so that a later process loads the compiled program
+    instead of tracing, lowering and compiling the loop again (the key: ``executable_key``;
+    ``static`` describes what the trace depends on beyond ``args``, e.g. closed-over settings).
 
-    What is kept is the ``jax.export`` form of the program (its StableHLO, pickled); loading it
-    gives the same program, whose machine code then comes from JAX's own persistent cache.
-    Without the cache, or for a program over several devices or processes, or one that cannot
-    be exported, this is ``jitted.lower(*args, **kwargs).compile()``. An entry that cannot be
-    read is traced again and replaced, one that cannot be written is not kept (each warns,
+    What is kept is XLA's serialized executable (``jax.experimental.serialize_executable``,
+    pickled): loading it skips the trace, the lowering and the cache key of JAX's own cache,
+    which cost 0.6-0.7 s for the sweep's chunk program even when JAX's cache held its machine
+    code (benchmarks/RESULTS.md, "Interactive speed"). Without the cache, or for a program over
+    several devices or processes, this is ``jitted.lower(*args, **kwargs).compile()``; a program
+    whose executable cannot be serialized is compiled and not kept. An entry that cannot be
+    read is compiled again and replaced, one that cannot be written is not kept (each warns,
     ``CACHE_WARNING``). Entries are pickles: the cache directory must be the user's own."""
     kwargs = kwargs or {}
     store = _executables
@@ -185,31 +211,43 @@ def compiled(jitted, args: tuple, *, name: str, static, kwargs: dict | None = No
     key = executable_key(name, (static, sorted(kwargs.items())), args)
     if key in _loaded:
         return _loaded[key]
-    path = store / f"{name}-{key}.pkl"
+    path = store / f"{name}-{key}.xla"
     jax.monitoring.record_event(_REQUEST)
-    exported = None
+    run = None
     if path.is_file():
         t0 = time.time()
         try:
-            exported = pickle.loads(path.read_bytes())
-        except Exception as err:  # a truncated or corrupted entry, another JAX's format
+            run = serialize_executable.deserialize_and_load(*pickle.loads(path.read_bytes()))
+        except Exception as err:  # a truncated or corrupted entry, another XLA's format
             warnings.warn(f"Error reading persistent compilation cache entry {path.name}: "
                           f"{type(err).__name__}: {err}", RuntimeWarning, stacklevel=2)  # fmt: skip
         else:
             jax.monitoring.record_event_time_span(_LOAD, t0, time.time())
             jax.monitoring.record_event(_HIT)
-    if exported is None:
-        try:
-            flat = jax.jit(lambda *xs: jitted(*jax.tree.unflatten(tree, xs), **kwargs))
-            exported = jax.export.export(flat)(*leaves)
-        except Exception:  # a program that cannot be exported (a callback, a custom call)
-            return jitted.lower(*args, **kwargs).compile()
-        _store(path, exported)
-    run = jax.jit(exported.call).lower(*leaves).compile()
+    if run is None:
+        flat = jax.jit(lambda *xs: jitted(*jax.tree.unflatten(tree, xs), **kwargs))
+        run = _compile_fresh(flat.lower(*leaves))
+        _store(path, run)
     if len(_loaded) >= 32:
         _loaded.clear()
     _loaded[key] = lambda *a: run(*jax.tree.leaves(a))
     return _loaded[key]
+
+
+def _compile_fresh(lowered):
+    """``lowered.compile()`` by XLA itself, not loaded from JAX's persistent cache: an
+    executable that XLA:CPU loaded from its serialized form serializes again without some of
+    its kernels (the copy fails at run time with "Function ... not found"), so only freshly
+    compiled ones are kept. JAX's cache is off for this one compilation (it decides once per
+    process whether it is used, hence ``reset_cache`` on both sides)."""
+    was = jax.config.jax_enable_compilation_cache
+    jax.config.update("jax_enable_compilation_cache", False)
+    _jax_cache.reset_cache()
+    try:
+        return lowered.compile()
+    finally:
+        jax.config.update("jax_enable_compilation_cache", was)
+        _jax_cache.reset_cache()
 
 
 def active() -> bool:
@@ -218,11 +256,11 @@ def active() -> bool:
     return _executables is not None
 
 
-def _store(path: pathlib.Path, exported) -> None:
-    """Write ``exported`` (without its VJP, a local function) atomically into ``path``."""
+def _store(path: pathlib.Path, run) -> None:
+    """Write the compiled ``run``'s serialized executable atomically into ``path``."""
     try:
-        data = pickle.dumps(dataclasses.replace(exported, _get_vjp=None))
-    except Exception:  # something in it does not pickle: not kept
+        data = pickle.dumps(serialize_executable.serialize(run))
+    except Exception:  # an executable or a tree that does not serialize: not kept
         return
     try:
         path.parent.mkdir(parents=True, exist_ok=True)

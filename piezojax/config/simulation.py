@@ -344,7 +344,8 @@ def parse_config(raw: dict, base: pathlib.Path | None = None) -> Config:
                                ini["h_hat"], ini["delta_hat"], dtype=dtype)  # fmt: skip
     if kind.startswith("blf") and not ini["allow_outside_barrier"]:
         f_seen = ini["f_hat"] if feedback == "estimate" else ini["f"]
-        e0 = f_seen - float(reference.value(0.0))
+        # one small program, not one per elementary operation (each eager op compiles its own)
+        e0 = f_seen - float(jax.jit(lambda r: r.value(0.0))(reference))
         l = float(controller.l)
         if not abs(e0) < l:
             raise ConfigError(
