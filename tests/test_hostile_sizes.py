@@ -90,7 +90,7 @@ def test_memory_check_uses_the_fraction_and_names_the_remedy():
 
 
 LIMITED = r"""
-import contextlib, io, json, resource, sys
+import contextlib, io, json, os, resource, sys
 resource.setrlimit(resource.RLIMIT_AS, (int(sys.argv[1]), int(sys.argv[1])))
 from piezojax import cli
 out = {}
@@ -99,7 +99,9 @@ for name, argv in json.loads(sys.argv[2]).items():
     with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
         rc = cli.main(argv)
     out[name] = [rc, err.getvalue()]
-print(json.dumps(out))
+print(json.dumps(out), flush=True)
+os._exit(0)  # as the console script ends (cli.console): no teardown of JAX's backend, which
+# once aborted here under the address-space cap after every case had answered
 """
 
 
