@@ -60,6 +60,7 @@ from piezojax.cli.common import (
 )
 from piezojax.config.common import ConfigError
 from piezojax.io import OutputExistsError, discard_all, remove_recreated
+from piezojax.plots import helper as figure_helper
 from piezojax.sim.diagnostics import SimulationDiverged
 
 
@@ -119,6 +120,7 @@ def _interrupted(worker: threading.Thread) -> None:
     (a normal exit there can crash in XLA's threads)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     try:
+        figure_helper.terminate_all()  # no helper may write into what is discarded next
         discard_all(closing=True)
         # a write already past its checks may still make the directory again: give the worker
         # a moment to fail on the missing directory, then remove what it made

@@ -26,9 +26,15 @@ from piezojax.cli.common import (
     timings,
 )
 from piezojax.io import write_bytes, write_csv, write_json
+from piezojax.plots import helper as figure_helper
 from piezojax.sim.metrics import trajectory_metrics
 from piezojax.sim.run import simulate
 from piezojax.sim.settings import SIGNAL_NAMES
+
+#: The figures the helper process draws (piezojax.plots.helper): about half of the drawing time,
+#: so that with trajectory.csv written here both processes finish together.
+PLOTS = "piezojax.plots.simulation"
+HELPER_SHARE = ("error.png", "observer_errors.png", "hysteresis_loop.png")
 
 
 def _scalar(x) -> Any:
@@ -46,6 +52,16 @@ def run_simulate(args: argparse.Namespace) -> int:
     (every signal, t first), metrics.json (figures of merit and a run block), config.toml (a
     verbatim copy of the input) and PNG figures."""
     clock = timings(args)
+    # the helper that draws part of the figures starts now, to be warm when they are drawn
+    helper = None if args.no_figures else figure_helper.start()
+    try:
+        return _simulate(args, clock, helper)
+    finally:
+        if helper is not None:
+            helper.close()
+
+
+def _simulate(args: argparse.Namespace, clock, helper) -> int:
     with clock.phase("parse"):
         config = load(args.config)
         source = pathlib.Path(args.config).read_bytes()  # copied verbatim into DIR/config.toml
@@ -62,6 +78,15 @@ def run_simulate(args: argparse.Namespace) -> int:
         metrics = {k: _scalar(v) for k, v in metrics.items()}
 
     out = staged.path
+    figure_args = dict(
+        l=float(ctl.l), M1=float(ctl.M1), M2=float(ctl.M2),
+        title=f"{pathlib.Path(args.config).stem}: {ctl.kind}, {s.mode} mode, {s.method}, "
+        f"dt = {s.dt:g} s",
+    )  # fmt: skip
+    share = None
+    if helper is not None:  # drawn there while this process writes and draws the others
+        share = helper.submit(PLOTS, "plot_simulation", signals=signals, out_dir=str(out),
+                              only=HELPER_SHARE, **figure_args)  # fmt: skip
     with clock.phase("write"):
         write_csv(out / "trajectory.csv", signals)
         write_bytes(out / "config.toml", source)
@@ -71,11 +96,17 @@ def run_simulate(args: argparse.Namespace) -> int:
             # matplotlib is imported only by the subcommands that draw
             from piezojax.plots import simulation as plots
 
-            figures = plots.plot_simulation(
-                signals, out, l=float(ctl.l), M1=float(ctl.M1), M2=float(ctl.M2),
-                title=f"{pathlib.Path(args.config).stem}: {ctl.kind}, {s.mode} mode, "
-                f"{s.method}, dt = {s.dt:g} s",
-            )  # fmt: skip
+            if share is None:
+                figures = plots.plot_simulation(signals, out, **figure_args)
+            else:
+                mine = [n for n in plots.SIMULATION_FIGURES if n not in HELPER_SHARE]
+                figures = plots.plot_simulation(signals, out, **figure_args, only=mine)
+                theirs = share.result()  # None: the helper failed, so they are drawn here
+                if theirs is None:
+                    theirs = plots.plot_simulation(signals, out, **figure_args, only=HELPER_SHARE)
+                order = {n: i for i, n in enumerate(plots.SIMULATION_FIGURES)}
+                figures = sorted([*figures, *map(pathlib.Path, theirs)],
+                                 key=lambda f: order[f.name])  # fmt: skip
     run = dict(
         command="simulate", config=str(args.config), mode=s.mode, method=s.method, dt=s.dt,
         Ts=s.period, t_end=s.t_end, dtype=config.dtype, controller=ctl.kind,

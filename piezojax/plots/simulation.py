@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import os
 import pathlib
-from collections.abc import Mapping, Sequence
+from collections.abc import Collection, Mapping, Sequence
 
 import numpy as np
 
@@ -62,6 +62,11 @@ def _finish(ax, xlabel: str | None, ylabel: str, legend: bool = True, loc="best"
         ax.legend(loc=loc, fontsize=8, framealpha=0.85)
 
 
+#: The files of ``plot_simulation``, in the order it draws them.
+SIMULATION_FIGURES = ("force.png", "error.png", "control.png", "hysteresis.png",
+                      "observer_errors.png", "saturations.png", "hysteresis_loop.png")  # fmt: skip
+
+
 def plot_simulation(
     signals: Mapping[str, np.ndarray],
     out_dir: str | os.PathLike,
@@ -70,6 +75,7 @@ def plot_simulation(
     M1: float | None = None,
     M2: float | None = None,
     title: str = "",
+    only: Collection[str] | None = None,
 ) -> list[pathlib.Path]:
     """Write the panels of one run as PNGs into ``out_dir`` and return their paths.
 
@@ -78,7 +84,7 @@ def plot_simulation(
     barrier half-width; ``M1``, ``M2`` [mN/s] the saturation bounds, drawn when given and the
     σ signals are not identically zero (the baselines leave them zero). Files: ``force.png``,
     ``error.png``, ``control.png``, ``hysteresis.png``, ``observer_errors.png``,
-    ``saturations.png``, ``hysteresis_loop.png``.
+    ``saturations.png``, ``hysteresis_loop.png``; ``only`` (file names) draws those alone.
     """
     s = _np(signals)
     out = io.ensure_dir(out_dir)  # not a staging directory that Ctrl-C discarded (io)
@@ -86,51 +92,60 @@ def plot_simulation(
     head = (title + ": ") if title else ""
     paths: list[pathlib.Path] = []
 
+    def want(name: str) -> bool:
+        return only is None or name in only
+
     # Force, reference, estimate; disturbance on its own axis below.
-    fig, (ax, ax2) = new_figure(2, 1, sharex=True, figsize=(8, 5.5))
-    ax.plot(t, s["f_ref"], color=COLORS["f_ref"], lw=1.0, ls="--", label="$f^d$ reference")
-    ax.plot(t, s["f"], color=COLORS["f"], lw=1.4, label="$f$ force")
-    if "f_hat" in s:
-        ax.plot(t, s["f_hat"], color=COLORS["f_hat"], lw=1.0, alpha=0.8, label=r"$\hat f$")
-    _finish(ax, None, "force [mN]")
-    ax.set_title(head + "force tracking")
-    ax2.plot(t, s["delta"], color=COLORS["delta"], lw=1.2, label=r"$\delta$ disturbance")
-    if "delta_hat" in s:
-        ax2.plot(t, s["delta_hat"], color=COLORS["delta_hat"], lw=1.0, label=r"$\hat\delta$")
-    _finish(ax2, "time [s]", "disturbance [mN/s]")
-    paths.append(save_figure(fig, out / "force.png"))
+    if want("force.png"):
+        fig, (ax, ax2) = new_figure(2, 1, sharex=True, figsize=(8, 5.5))
+        ax.plot(t, s["f_ref"], color=COLORS["f_ref"], lw=1.0, ls="--", label="$f^d$ reference")
+        ax.plot(t, s["f"], color=COLORS["f"], lw=1.4, label="$f$ force")
+        if "f_hat" in s:
+            ax.plot(t, s["f_hat"], color=COLORS["f_hat"], lw=1.0, alpha=0.8, label=r"$\hat f$")
+        _finish(ax, None, "force [mN]")
+        ax.set_title(head + "force tracking")
+        ax2.plot(t, s["delta"], color=COLORS["delta"], lw=1.2, label=r"$\delta$ disturbance")
+        if "delta_hat" in s:
+            ax2.plot(t, s["delta_hat"], color=COLORS["delta_hat"], lw=1.0, label=r"$\hat\delta$")
+        _finish(ax2, "time [s]", "disturbance [mN/s]")
+        paths.append(save_figure(fig, out / "force.png"))
 
     # Tracking error with the barrier, full horizon and the first 0.1 s.
-    fig, (ax, ax2) = new_figure(1, 2, figsize=(10, 4.2), margins=Margins(wspace=1.25))  # long title
-    for a, stop in ((ax, None), (ax2, 0.1)):
-        m = slice(None) if stop is None else t <= stop + 1e-12
-        a.plot(t[m], s["e"][m], color=COLORS["e"], lw=1.3, label="$e = f - f^d$")
-        _bounds(a, t, l, f"$\\pm l$ = ±{l:g}")
-        _finish(a, "time [s]", "error [mN]", legend=stop is None)
-    ax.set_title(head + "tracking error")
-    ax2.set_title("first 0.1 s")
-    paths.append(save_figure(fig, out / "error.png"))
+    if want("error.png"):
+        fig, (ax, ax2) = new_figure(
+            1, 2, figsize=(10, 4.2), margins=Margins(wspace=1.25)
+        )  # long title
+        for a, stop in ((ax, None), (ax2, 0.1)):
+            m = slice(None) if stop is None else t <= stop + 1e-12
+            a.plot(t[m], s["e"][m], color=COLORS["e"], lw=1.3, label="$e = f - f^d$")
+            _bounds(a, t, l, f"$\\pm l$ = ±{l:g}")
+            _finish(a, "time [s]", "error [mN]", legend=stop is None)
+        ax.set_title(head + "tracking error")
+        ax2.set_title("first 0.1 s")
+        paths.append(save_figure(fig, out / "error.png"))
 
     # Control: voltage and its rate.
-    fig, (ax, ax2) = new_figure(2, 1, sharex=True, figsize=(8, 5.5))
-    ax.plot(t, s["u"], color=COLORS["u"], lw=1.3)
-    _finish(ax, None, "voltage $u$ [V]", legend=False)
-    ax.set_title(head + "control")
-    ax2.plot(t, s["u_dot"], color=COLORS["u_dot"], lw=1.0)
-    _finish(ax2, "time [s]", "$v = u'$ [V/s]", legend=False)
-    paths.append(save_figure(fig, out / "control.png"))
+    if want("control.png"):
+        fig, (ax, ax2) = new_figure(2, 1, sharex=True, figsize=(8, 5.5))
+        ax.plot(t, s["u"], color=COLORS["u"], lw=1.3)
+        _finish(ax, None, "voltage $u$ [V]", legend=False)
+        ax.set_title(head + "control")
+        ax2.plot(t, s["u_dot"], color=COLORS["u_dot"], lw=1.0)
+        _finish(ax2, "time [s]", "$v = u'$ [V/s]", legend=False)
+        paths.append(save_figure(fig, out / "control.png"))
 
     # Hysteresis state and estimate.
-    fig, ax = new_figure()
-    ax.plot(t, s["h"], color=COLORS["h"], lw=1.4, label="$h$")
-    if "h_hat" in s:
-        ax.plot(t, s["h_hat"], color=COLORS["h_hat"], lw=1.0, ls="--", label=r"$\hat h$")
-    _finish(ax, "time [s]", "hysteresis $h$ [µm]")
-    ax.set_title(head + "hysteresis and its estimate")
-    paths.append(save_figure(fig, out / "hysteresis.png"))
+    if want("hysteresis.png"):
+        fig, ax = new_figure()
+        ax.plot(t, s["h"], color=COLORS["h"], lw=1.4, label="$h$")
+        if "h_hat" in s:
+            ax.plot(t, s["h_hat"], color=COLORS["h_hat"], lw=1.0, ls="--", label=r"$\hat h$")
+        _finish(ax, "time [s]", "hysteresis $h$ [µm]")
+        ax.set_title(head + "hysteresis and its estimate")
+        paths.append(save_figure(fig, out / "hysteresis.png"))
 
     # Observer errors.
-    if all(k in s for k in ("f_hat", "h_hat", "delta_hat")):
+    if want("observer_errors.png") and all(k in s for k in ("f_hat", "h_hat", "delta_hat")):
         fig, axes = new_figure(3, 1, sharex=True, figsize=(8, 6.5))
         rows = (
             ("f_hat", "f", r"$\hat f - f$ [mN]"),
@@ -149,7 +164,7 @@ def plot_simulation(
     has_sigma = all(k in s for k in ("sigma1", "sigma2")) and (
         np.any(s["sigma1"] != 0) or np.any(s["sigma2"] != 0)
     )
-    if has_sigma:
+    if has_sigma and want("saturations.png"):
         fig, axes = new_figure(2, 1, sharex=True, figsize=(8, 5.5))
         for a, i, M in ((axes[0], 1, M1), (axes[1], 2, M2)):
             a.plot(t, s[f"sigma{i}_arg"], color=COLORS["arg"], lw=1.0, label=f"argument of σ{i}")
@@ -162,7 +177,8 @@ def plot_simulation(
         axes[0].set_title(head + "saturations")
         paths.append(save_figure(fig, out / "saturations.png"))
 
-    paths.append(plot_hysteresis_loop(s, out / "hysteresis_loop.png", title=title))
+    if want("hysteresis_loop.png"):
+        paths.append(plot_hysteresis_loop(s, out / "hysteresis_loop.png", title=title))
     return paths
 
 
