@@ -14,7 +14,6 @@ from collections.abc import Callable
 
 import jax
 import jax.numpy as jnp
-import optax
 from jax import lax
 
 from piezojax.identify.model import FitOptions
@@ -56,6 +55,8 @@ def start_costs(residual: Residual):
 
 
 def adam_warm_start(residual: Residual, Z: jax.Array, opts: FitOptions, bar):
+    import optax  # here, not at the top: 0.1 s of the start of every command that does not fit
+
     """``opts.warm_start_steps`` Adam steps from every start (rows of ``Z``), in compiled chunks
     of ``opts.chunk`` steps (``bar`` updated between chunks); a step whose cost or gradient is
     not finite is skipped and the start goes back to its best point. Returns the best point of

@@ -31,7 +31,6 @@ import time
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optax
 from jax import Array
 from jax.typing import ArrayLike
 
@@ -194,6 +193,8 @@ def _objective(raw, bound, params, scenario, settings, spec, gradient):
 
 
 def _make_step(settings: SimSettings, spec: AttackSpec, gradient: Strategy):
+    import optax  # here, not at the top: 0.1 s of the start of every other command
+
     opt = optax.chain(optax.zero_nans(), optax.clip_by_global_norm(10.0),
                       optax.adam(spec.learning_rate))  # fmt: skip
     grad = jax.value_and_grad(_objective, has_aux=True)

@@ -26,11 +26,11 @@ import math
 import sys
 import time
 from collections.abc import Callable
+from typing import TYPE_CHECKING
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optax
 
 from piezojax import limits
 from piezojax._pytree import replace
@@ -58,6 +58,9 @@ from piezojax.studies.scenarios import (
     draw_keyed,
     noise_sequence,
 )
+
+if TYPE_CHECKING:
+    import optax
 
 SCHEDULES = ("constant", "cosine", "exponential")
 AGGREGATES = ("mean", "cvar")
@@ -284,6 +287,8 @@ class Tuner:
 
 
 def _schedule(spec: TuneSpec):
+    import optax  # here, not at the top: 0.1 s of the start of every command that does not tune
+
     lr, n = spec.learning_rate, spec.iterations
     if spec.schedule == "constant":
         return optax.constant_schedule(lr)
@@ -294,6 +299,8 @@ def _schedule(spec: TuneSpec):
 
 def optimizer(spec: TuneSpec) -> optax.GradientTransformation:
     """Gradient clipping then Adam with the spec's schedule."""
+    import optax
+
     return optax.chain(optax.clip_by_global_norm(spec.clip_norm), optax.adam(_schedule(spec)))
 
 
@@ -337,6 +344,8 @@ def tune(spec: TuneSpec, params: LoopParams, scenario: Scenario, settings: SimSe
     (``check_tune_size``); one projected, after its first iterations, to take longer than
     ``long_run_s`` (default ``limits.LONG_RUN_S``) says how long in a ``UserWarning``.
     ``gradient``: how the objective's gradient is computed (``piezojax.gradients``)."""
+    import optax
+
     t0 = time.perf_counter()
     check_tune_size(spec, params, scenario, settings, () if sets is not None else tuple(SET_TAGS))
     gm = spec.gains
