@@ -183,6 +183,31 @@ def test_a_stored_program_equals_the_direct_one(tmp_path, monkeypatch):
     assert len(list(tmp_path.glob("t-*.xla"))) == 2
 
 
+def test_a_program_that_does_not_serialize_is_marked_and_compiled_as_any(tmp_path, monkeypatch):
+    monkeypatch.setattr(cache, "_executables", tmp_path)
+    monkeypatch.setattr(cache, "_loaded", {})
+    fresh = []
+    monkeypatch.setattr(
+        cache, "_compile_fresh", lambda lowered: fresh.append(1) or lowered.compile()
+    )
+
+    def refuse(run):
+        raise NotImplementedError("serialize_executables with const_args")
+
+    monkeypatch.setattr(cache.serialize_executable, "serialize", refuse)
+    f = jax.jit(_program)
+    args = (jnp.linspace(-1.0, 2.0, 7), jnp.asarray(0.5))
+    first = cache.compiled(f, args, name="t", static="v1")
+    assert not list(tmp_path.glob("t-*.xla")) and len(list(tmp_path.glob("t-*.unkept"))) == 1
+    monkeypatch.setattr(cache, "_loaded", {})  # as a new process would
+    second = cache.compiled(f, args, name="t", static="v1")
+    assert fresh == [1]  # only the first compiled with JAX's cache off
+    for run in (first, second):
+        got, want = run(*args), f(*args)
+        for k in want:
+            np.testing.assert_array_equal(np.asarray(got[k]), np.asarray(want[k]))
+
+
 def test_a_full_disk_leaves_the_program_working(tmp_path, monkeypatch):
     monkeypatch.setattr(cache, "_executables", tmp_path)
     monkeypatch.setattr(cache, "_loaded", {})

@@ -200,7 +200,8 @@ def compiled(jitted, args: tuple, *, name: str, static, kwargs: dict | None = No
     which cost 0.6-0.7 s for the sweep's chunk program even when JAX's cache held its machine
     code (benchmarks/RESULTS.md, "Interactive speed"). Without the cache, or for a program over
     several devices or processes, this is ``jitted.lower(*args, **kwargs).compile()``; a program
-    whose executable cannot be serialized is compiled and not kept. An entry that cannot be
+    whose executable cannot be serialized is not kept, and an empty ``.unkept`` file makes later
+    processes compile it through JAX's cache. An entry that cannot be
     read is compiled again and replaced, one that cannot be written is not kept (each warns,
     ``CACHE_WARNING``). Entries are pickles: the cache directory must be the user's own."""
     kwargs = kwargs or {}
@@ -226,8 +227,12 @@ def compiled(jitted, args: tuple, *, name: str, static, kwargs: dict | None = No
             jax.monitoring.record_event(_HIT)
     if run is None:
         flat = jax.jit(lambda *xs: jitted(*jax.tree.unflatten(tree, xs), **kwargs))
-        run = _compile_fresh(flat.lower(*leaves))
-        _store(path, run)
+        unkept = path.with_suffix(".unkept")
+        if unkept.is_file():  # it did not serialize before: JAX's own cache may hold it
+            run = flat.lower(*leaves).compile()
+        else:
+            run = _compile_fresh(flat.lower(*leaves))
+            _store(path, run, unkept)
     if len(_loaded) >= 32:
         _loaded.clear()
     _loaded[key] = lambda *a: run(*jax.tree.leaves(a))
@@ -256,12 +261,14 @@ def active() -> bool:
     return _executables is not None
 
 
-def _store(path: pathlib.Path, run) -> None:
-    """Write the compiled ``run``'s serialized executable atomically into ``path``."""
+def _store(path: pathlib.Path, run, unkept: pathlib.Path) -> None:
+    """Write the compiled ``run``'s serialized executable atomically into ``path``; where it
+    does not serialize, the empty file ``unkept`` says so to later processes, which then
+    compile it as any program (through JAX's cache) instead of afresh every time."""
     try:
         data = pickle.dumps(serialize_executable.serialize(run))
-    except Exception:  # an executable or a tree that does not serialize: not kept
-        return
+    except Exception:  # an executable or a tree that does not serialize (e.g. constants)
+        path, data = unkept, b""
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
         fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}-")

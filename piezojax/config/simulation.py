@@ -344,8 +344,7 @@ def parse_config(raw: dict, base: pathlib.Path | None = None) -> Config:
                                ini["h_hat"], ini["delta_hat"], dtype=dtype)  # fmt: skip
     if kind.startswith("blf") and not ini["allow_outside_barrier"]:
         f_seen = ini["f_hat"] if feedback == "estimate" else ini["f"]
-        # one small program, not one per elementary operation (each eager op compiles its own)
-        e0 = f_seen - float(jax.jit(lambda r: r.value(0.0))(reference))
+        e0 = f_seen - float(_value_at_zero(reference))
         l = float(controller.l)
         if not abs(e0) < l:
             raise ConfigError(
@@ -356,6 +355,11 @@ def parse_config(raw: dict, base: pathlib.Path | None = None) -> Config:
     params = LoopParams(plant=plant, model=model, observer=observer, controller=controller)
     return Config(params=params, scenario=scenario, settings=settings, dtype=sim["dtype"], raw=raw,
                   gradient=gradient, fits=fits)  # fmt: skip
+
+
+#: f^d(0): one small program per reference kind, not one per elementary operation (each eager
+#: operation compiles its own)
+_value_at_zero = jax.jit(lambda reference: reference.value(0.0))
 
 
 def split_config(raw: dict, section: str, allowed, what: str,

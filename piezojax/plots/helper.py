@@ -58,7 +58,8 @@ _LOCK = threading.Lock()
 
 class Share:
     """One request sent to the helper; ``result()`` waits for its value, or ``None`` where the
-    helper failed (the caller then does the work itself)."""
+    helper failed (the caller then does the work itself). The helper answers in order: send the
+    next request after this one's ``result()``."""
 
     def __init__(self, helper: FigureProcess, payload: bytes) -> None:
         self._helper = helper
