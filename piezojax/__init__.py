@@ -59,6 +59,7 @@ from piezojax.studies.attack import (
     bisect,
     gradient_attack,
     random_search,
+    without_attacker,
 )
 from piezojax.studies.gains import GainMap
 from piezojax.studies.objective import Objective
@@ -169,4 +170,5 @@ __all__ = [
     "trajectory_metrics",
     "tune",
     "use_small_loops",
+    "without_attacker",
 ]

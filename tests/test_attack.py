@@ -23,6 +23,7 @@ from piezojax.studies.attack import (
     project,
     random_raw,
     random_search,
+    without_attacker,
 )
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
@@ -127,6 +128,32 @@ def test_cli_attack_writes_its_files(tmp_path, loop):
     bad.write_text(short_text("\n[attack]\nstarts = 0\n"))
     rc, _, stderr = run_cli("attack", bad, "--out", tmp_path / "o2")
     assert rc == 2 and "attack.starts" in stderr
+
+
+def test_a_loop_that_breaks_with_no_attacker_has_threshold_zero_and_no_search(tmp_path, loop):
+    # The bisection's lower end D = 0 is the undisturbed loop. With the attacker on top of a
+    # configured disturbance 30x the letter's, that loop leaves |e| < l by itself: there is no
+    # smallest breaking bound > 0 to search for, and saying "the smallest bound found" would be
+    # false. Without on_top (the attacker replaces it) the same loop holds: e(0)/l = 0.5/0.65.
+    params, scenario, settings = loop
+    held = without_attacker(params, scenario, settings, AttackSpec(spacing=0.02))
+    assert not held["broken"] and held["ratio"] == pytest.approx(0.5 / 0.65, rel=1e-12)
+    assert held["first_violation_time"] == math.inf
+    extra = "\n[attack]\n" + "".join(f"{k} = {v}\n" for k, v in ATTACK.items()) + "on_top = true\n"
+    config = tmp_path / "attack.toml"
+    config.write_text(short_text(extra).replace("gain = 1.0", "gain = 30.0"))
+    rc, stdout, stderr = run_cli("attack", config, "--out", tmp_path / "out")
+    assert rc == 0, stderr
+    assert "leaves |e| < l with no attacker" in stdout and "no search run" in stdout, stdout
+    s = json.loads((tmp_path / "out" / "attack.json").read_text())
+    assert s["without_attacker"]["broken"] and s["without_attacker"]["max_abs_e_over_l"] > 1.0
+    assert 0.0 < s["without_attacker"]["first_violation_time"] < 0.4
+    assert s["attack"]["threshold"] == 0.0 and s["attack"]["history"] == []
+    assert s["random_search"]["threshold"] == 0.0 and s["worst"]["bound"] == 0.0
+    assert s["worst"]["best_ratio"] == s["without_attacker"]["max_abs_e_over_l"]
+    assert not (tmp_path / "out" / "bisection.png").exists()  # no search, nothing to plot
+    for name in ("worst_disturbance.csv", "worst.png", "config.toml"):
+        assert (tmp_path / "out" / name).stat().st_size > 0
 
 
 def test_spacing_past_the_horizon_and_starts_that_cannot_fit_are_refused(loop):

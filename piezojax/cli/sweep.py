@@ -179,7 +179,14 @@ def run_attack_command(args: argparse.Namespace) -> int:
     random disturbances, and write into DIR: attack.json, worst_disturbance.csv (the worst
     trajectory found), config.toml (verbatim) and PNG figures."""
     from piezojax.config.attack import parse_attack_config
-    from piezojax.studies.attack import bisect, gradient_attack, random_search, simulate_knots
+    from piezojax.studies.attack import (
+        bisect,
+        gradient_attack,
+        n_knots,
+        random_search,
+        simulate_knots,
+        without_attacker,
+    )
 
     clock = timings(args)
     with clock.phase("parse"):
@@ -196,12 +203,24 @@ def run_attack_command(args: argparse.Namespace) -> int:
           f"bound, t_end = {s.t_end:g} s, knots every {spec.spacing:g} s")  # fmt: skip
     grad = config.gradient
     with clock.phase("compute"):
-        res_a = bisect(lambda b: gradient_attack(p, sc, s, spec, b, gradient=grad), spec,
-                       log("attack"))  # fmt: skip
+        base = without_attacker(p, sc, s, spec)
         res_r = None
-        if do_random:
-            res_r = bisect(lambda b: random_search(p, sc, s, spec, b, budget), spec,
-                           log("random"))  # fmt: skip
+        if base["broken"]:  # D = 0 already breaks: the smallest breaking bound is 0, no search
+            print(f"  the loop leaves |e| < l with no attacker (delta = 0): max|e|/l = "
+                  f"{base['ratio']:.4g}, first at t = {base['first_violation_time']:.4g} s, so "
+                  "the smallest bound that breaks it is 0; no search run (worst.png shows this "
+                  "loop)", flush=True)  # fmt: skip
+            zero = dict(bound=0.0, rate_bound=0.0, best_ratio=base["ratio"], simulations=1,
+                        best_knots=np.zeros(n_knots(s.t_end, spec.spacing)))  # fmt: skip
+            res_a = dict(threshold=0.0, held_below=None, history=[], at_threshold=zero)
+            if do_random:
+                res_r = dict(res_a)
+        else:
+            res_a = bisect(lambda b: gradient_attack(p, sc, s, spec, b, gradient=grad), spec,
+                           log("attack"))  # fmt: skip
+            if do_random:
+                res_r = bisect(lambda b: random_search(p, sc, s, spec, b, budget), spec,
+                               log("random"))  # fmt: skip
 
     out = staged.path
     l = float(p.controller.l)
@@ -214,6 +233,8 @@ def run_attack_command(args: argparse.Namespace) -> int:
                     simulations=int(sum(r["simulations"] for r in res["history"])))  # fmt: skip
 
     summary = dict(
+        without_attacker=dict(max_abs_e_over_l=base["ratio"], broken=base["broken"],
+                      first_violation_time=base["first_violation_time"]),  # fmt: skip
         attack=strip(res_a), random_search=strip(res_r),
         spec=dataclasses.asdict(spec),
         run=dict(config=str(args.config), t_end=s.t_end, dt=s.dt, mode=s.mode, method=s.method,
@@ -236,13 +257,16 @@ def run_attack_command(args: argparse.Namespace) -> int:
         with clock.phase("figures"):
             from piezojax.plots import sweep as sweep_plots
 
+            title = "no attacker (δ = 0): the loop already leaves |e| < l" if base["broken"] else ""
             sweep_plots.plot_attack(sig, l, worst["bound"], worst["rate_bound"],
-                                    out / "worst.png")  # fmt: skip
+                                    out / "worst.png", title)  # fmt: skip
+            files.append("worst.png")
             hist = [dict(r, method="attack") for r in res_a["history"]]
             if res_r is not None:
                 hist += [dict(r, method="random") for r in res_r["history"]]
-            sweep_plots.plot_bisection(hist, out / "bisection.png")
-        files += ["worst.png", "bisection.png"]
+            if hist:  # none when the undisturbed loop already breaks the barrier
+                sweep_plots.plot_bisection(hist, out / "bisection.png")
+                files.append("bisection.png")
     summary["run"] = clock.record(summary["run"])
     write_json(out / "attack.json", summary)
     out = staged.commit()

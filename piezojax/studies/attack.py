@@ -292,10 +292,24 @@ def random_search(params: LoopParams, scenario: Scenario, settings: SimSettings,
                 simulations=n, wall_time_s=time.perf_counter() - t0)  # fmt: skip
 
 
+def without_attacker(params: LoopParams, scenario: Scenario, settings: SimSettings,
+                     spec: AttackSpec) -> dict:  # fmt: skip
+    """The loop with no attacker (δ = 0: the configured disturbance if ``spec.on_top``, none
+    otherwise). The bisection's lower end D = 0 is this loop, so it must hold the barrier for
+    a smallest breaking bound to exist. Returns ``ratio`` (max|e|/l, inf if non-finite),
+    ``broken`` (ratio ≥ 1) and ``first_violation_time`` [s] (inf if none)."""
+    zero = jnp.zeros(n_knots(settings.t_end, spec.spacing), plant_dtype(params.plant))
+    m = evaluate_knots(params, scenario, settings, spec, zero)
+    r = float(m["max_abs_e"] / params.controller.l) if bool(m["finite"]) else math.inf
+    return dict(ratio=r, broken=bool(not r < 1.0),
+                first_violation_time=float(m["first_violation_time"]))  # fmt: skip
+
+
 def bisect(search, spec: AttackSpec, log=None) -> dict:
     """The smallest bound at which ``search(bound) -> dict(broken, ...)`` breaks the barrier:
     bracket from ``spec.bound`` (doubling until broken, at most ``max_doublings``; halving the
-    lower end is not needed as D = 0 is the undisturbed loop), then ``bisection_steps`` halvings.
+    lower end is not needed: D = 0 is the undisturbed loop, which ``without_attacker`` checks first),
+    then ``bisection_steps`` halvings.
     Returns ``threshold`` (the smallest breaking bound found; inf if none), ``held_below``
     (the largest bound tested that held), every evaluation in ``history`` and the worst result
     at the threshold in ``at_threshold``."""
