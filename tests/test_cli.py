@@ -6,6 +6,7 @@ import csv
 import io
 import json
 import math
+import os
 import pathlib
 import shutil
 import subprocess
@@ -272,11 +273,34 @@ def test_version_and_help():
 
 def test_load_enables_x64_for_a_float64_config(tmp_path, x64_disabled):
     cfg32 = paper_variant(tmp_path, "f32.toml", ('dtype = "float64"', 'dtype = "float32"'))
-    assert cli_common.load(cfg32).params.plant.A.dtype == np.float32
+    assert cli_common.load(cfg32)[0].params.plant.A.dtype == np.float32
     assert not jax.config.jax_enable_x64  # a float32 config leaves JAX as it is
-    assert cli_common.peek_dtype(PAPER) == "float64"
-    assert cli_common.load(PAPER).params.plant.A.dtype == np.float64
+    config, source = cli_common.load(PAPER)
+    assert config.params.plant.A.dtype == np.float64 and source == PAPER.read_bytes()
     assert jax.config.jax_enable_x64
+
+
+def test_a_config_read_from_a_pipe_is_read_once(tmp_path):
+    # `piezojax simulate <(...)`: a FIFO yields its bytes once; reading it for the dtype first
+    # left nothing for the parse ("missing section")
+    import threading
+
+    fifo = tmp_path / "config.fifo"
+    os.mkfifo(fifo)
+    text = PAPER.read_bytes()
+
+    def feed():  # the bytes, then nothing to a second reader (as a pipe would: no hang)
+        for data in (text, b""):
+            with open(fifo, "wb") as f:
+                f.write(data)
+
+    writer = threading.Thread(target=feed, daemon=True)
+    writer.start()
+    config, source = cli_common.load(fifo)
+    with open(fifo, "rb"):  # release the writer's second open
+        pass
+    writer.join()
+    assert source == text and config.settings.t_end == 10.0
 
 
 @pytest.fixture

@@ -22,7 +22,7 @@ from piezojax._xla import cache as compile_cache
 from piezojax._xla.cache import CACHE_WARNING, ENV_DIR, ENV_DISABLE
 from piezojax.cli.timing import Timings
 from piezojax.config.common import ConfigError
-from piezojax.config.simulation import Config, load_config
+from piezojax.config.simulation import Config, parse_config
 from piezojax.io import OutputDir, closing, write_bytes
 
 PROG = "piezojax"
@@ -188,23 +188,18 @@ def start_compile_cache(args: argparse.Namespace) -> None:
         compile_cache.enable_compile_cache()
 
 
-def peek_dtype(path: pathlib.Path) -> str:
-    """``[simulation] dtype`` of a TOML file without validating it (default "float64"; a file
-    that cannot be read is left to ``load_config`` to report)."""
-    try:
-        raw = tomllib.loads(pathlib.Path(path).read_text())
-    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError):
-        return "float64"
+def _dtype_of(raw: dict) -> str:
+    """``[simulation] dtype`` of a parsed file without validating it (default "float64")."""
     sim = raw.get("simulation", {})
     dtype = sim.get("dtype", "float64") if isinstance(sim, dict) else "float64"
     return dtype if isinstance(dtype, str) else "float64"
 
 
-def load(path: pathlib.Path) -> Config:
-    """Load a configuration, enabling float64 in JAX first when the file asks for it."""
-    if peek_dtype(path) == "float64" and not jax.config.jax_enable_x64:
-        jax.config.update("jax_enable_x64", True)
-    return load_config(path)
+def load(path: pathlib.Path) -> tuple[Config, bytes]:
+    """A configuration and its bytes, the file read once (so a pipe works too), float64
+    enabled in JAX first when the file asks for it."""
+    raw, source = read_raw(path)
+    return parse_config(raw, pathlib.Path(path).resolve().parent), source
 
 
 def output_dir(args: argparse.Namespace, *inputs: pathlib.Path | None) -> OutputDir:
@@ -215,11 +210,10 @@ def output_dir(args: argparse.Namespace, *inputs: pathlib.Path | None) -> Output
 
 
 def read_raw(path: pathlib.Path) -> tuple[dict, bytes]:
-    """The TOML mapping of a config file and its bytes (copied verbatim into the outputs),
-    enabling float64 in JAX first when the file asks for it."""
+    """The TOML mapping of a config file and its bytes (copied verbatim into the outputs), the
+    file read once (a pipe such as ``<(...)`` works too), enabling float64 in JAX first when
+    the file asks for it."""
     path = pathlib.Path(path)
-    if peek_dtype(path) == "float64" and not jax.config.jax_enable_x64:
-        jax.config.update("jax_enable_x64", True)
     try:
         source = path.read_bytes()
     except FileNotFoundError:
@@ -228,6 +222,8 @@ def read_raw(path: pathlib.Path) -> tuple[dict, bytes]:
         raw = tomllib.loads(source.decode())
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as err:
         raise ConfigError(f"{path} is not valid TOML: {err}") from None
+    if _dtype_of(raw) == "float64" and not jax.config.jax_enable_x64:
+        jax.config.update("jax_enable_x64", True)
     return raw, source
 
 

@@ -63,8 +63,7 @@ def run_simulate(args: argparse.Namespace) -> int:
 
 def _simulate(args: argparse.Namespace, clock, helper) -> int:
     with clock.phase("parse"):
-        config = load(args.config)
-        source = pathlib.Path(args.config).read_bytes()  # copied verbatim into DIR/config.toml
+        config, source = load(args.config)  # source: copied verbatim into DIR/config.toml
         staged = output_dir(args, args.config)
     s = config.settings
     with clock.phase("compute"):

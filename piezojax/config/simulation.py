@@ -281,9 +281,13 @@ def parse_config(raw: dict, base: pathlib.Path | None = None) -> Config:
     model, fit_m = (_plant("model", raw["model"], dtype, plant, base, h0) if "model" in raw
                     else (plant, None))  # fmt: skip
     if not is_classical(model):
-        where = "'model.fit'" if fit_m else "[plant] fit without a [model] section"
-        raise ConfigError(f"{where} gives a {type(model).__name__} ('{(fit_m or fit_p)['model']}'"
-                          f" fit), but {_NOT_CLASSICAL} (as [model])")  # fmt: skip
+        kind = f"a {type(model).__name__} ('{(fit_m or fit_p)['model']}' fit)"
+        if fit_m:
+            raise ConfigError(f"'model.fit' gives {kind}, but {_NOT_CLASSICAL}")
+        raise ConfigError(f"[plant] fit gives {kind} and, without a [model] section, the model "
+                          "is the plant; but the observer and controller assume the classical "
+                          "Bouc-Wen plant (SPEC §2-3): add a [model] section with set = 1..4, the "
+                          "nine values, or fit = a 'force' or 'displacement' fit")  # fmt: skip
     fits = {k: v for k, v in (("plant", fit_p), ("model", fit_m)) if v is not None}
 
     obs = dict(raw.get("observer", {}))
