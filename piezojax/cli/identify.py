@@ -41,7 +41,7 @@ from piezojax.cli.common import (
     timings,
 )
 from piezojax.config.common import ConfigError
-from piezojax.config.fit import load_fit_config, peek_fit_dtype
+from piezojax.config.fit import fit_dtype_of, parse_fit_config, read_config_bytes
 from piezojax.identify.engine import fit
 from piezojax.identify.models import get_model
 from piezojax.identify.records import load_record, unit_factor
@@ -67,9 +67,9 @@ def run_fit(args: argparse.Namespace) -> int:
     in message) and exits 1 with one error line."""
     clock = timings(args)
     with clock.phase("parse"):
-        _enable_x64(peek_fit_dtype(args.config))
-        cfg = load_fit_config(args.config)
-        source = pathlib.Path(args.config).read_bytes()
+        raw, source = read_config_bytes(args.config)  # once: a pipe works too
+        _enable_x64(fit_dtype_of(raw))
+        cfg = parse_fit_config(raw, base=pathlib.Path(args.config).resolve().parent)
         d = cfg.data
         path = args.data or d.file
         rec = cfg.record(path)

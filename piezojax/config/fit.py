@@ -239,9 +239,16 @@ def parse_fit_config(raw: dict, base: pathlib.Path | None = None) -> FitConfig:
 def read_config(path: str | pathlib.Path, what: str = "a fit configuration") -> dict:
     """The TOML mapping of a configuration file, or ``ConfigError`` naming the file once when
     it is not UTF-8 text or not valid TOML (``what`` says what the file should be)."""
+    return read_config_bytes(path, what)[0]
+
+
+def read_config_bytes(path: str | pathlib.Path,
+                      what: str = "a fit configuration") -> tuple[dict, bytes]:  # fmt: skip
+    """``read_config`` and the file's bytes, the file read once (a pipe works too)."""
     path = pathlib.Path(path)
+    source = path.read_bytes()
     try:
-        return tomllib.loads(path.read_text(encoding="utf-8"))
+        return tomllib.loads(source.decode("utf-8")), source
     except UnicodeDecodeError as err:
         raise ConfigError(f"{path}: not a UTF-8 text file (byte {err.start} cannot be decoded); "
                           f"{what} is TOML text") from None  # fmt: skip
@@ -255,15 +262,20 @@ def load_fit_config(path: str | pathlib.Path) -> FitConfig:
     return parse_fit_config(read_config(path), base=path.resolve().parent)
 
 
+def fit_dtype_of(raw: dict) -> str:
+    """``[model] dtype`` of a parsed file without validating (default float64)."""
+    m = raw.get("model", {})
+    d = m.get("dtype", "float64") if isinstance(m, dict) else "float64"
+    return d if isinstance(d, str) else "float64"
+
+
 def peek_fit_dtype(path: str | pathlib.Path) -> str:
-    """``[model] dtype`` without validating (default float64)."""
+    """``[model] dtype`` of a file without validating (default float64)."""
     try:
-        raw = tomllib.loads(pathlib.Path(path).read_text())
-        d = raw.get("model", {}).get("dtype", "float64")
-        return d if isinstance(d, str) else "float64"
-    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError, AttributeError):
+        return fit_dtype_of(tomllib.loads(pathlib.Path(path).read_text()))
+    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError):
         return "float64"
 
 
 __all__ = ["DEFAULT_COLUMNS", "DataSettings", "FitConfig", "load_fit_config", "parse_fit_config",
-           "peek_fit_dtype", "read_config"]  # fmt: skip
+           "peek_fit_dtype", "fit_dtype_of", "read_config", "read_config_bytes"]  # fmt: skip
