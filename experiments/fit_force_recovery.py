@@ -14,7 +14,10 @@ reported 2-sigma bar.
 
 With ``--extra-seeds K`` it also fits K seeds in all (the first 10 are the same) and tabulates how
 well calibrated the error bars are: the fraction inside 2σ, and the mean and std over seeds of
-error/σ (0 and 1 for exact linearised bars).
+error/σ (0 and 1 for exact linearised bars). With K ≥ 50 it also judges them as SPEC §7 does: the
+fraction inside 2σ pooled over the parameters must lie in the binomial 95 % band around 95.4 %,
+and the std of error/σ of each parameter near 1 (its 95 % range for K seeds is printed, and how
+many of the parameters fall outside it, of which 5 % do by chance).
 """
 
 import argparse
@@ -33,6 +36,7 @@ from piezojax._xla.flags import use_small_loops  # noqa: E402
 
 use_small_loops()  # XLA:CPU's one-kernel loops, before the first computation (xla_flags)
 
+from piezojax.identify import coverage  # noqa: E402
 from piezojax.identify.engine import fit  # noqa: E402
 from piezojax.identify.model import FitOptions  # noqa: E402
 from piezojax.identify.models import FORCE, force_combinations  # noqa: E402
@@ -162,6 +166,13 @@ def main():
     table = "\n".join(lines)
     if len(many_lines) > 2:
         table += "\n\n" + "\n".join(many_lines)
+    noisy = {k: summary[f"set{k}_noise_1pct"] for k in (1, 3)}
+    pooled_e = {f"set{k}.{n}": v["errors"][n] for k, v in noisy.items() for n in NAMES}
+    pooled_s = {f"set{k}.{n}": v["std_errors"][n] for k, v in noisy.items() for n in NAMES}
+    if min(len(v) for v in pooled_e.values()) >= 50:  # SPEC §7 asks for 50 seeds or more
+        verdict = coverage.judge(pooled_e, pooled_s)
+        summary["calibration_spec7"] = verdict
+        table += "\n\nSPEC §7: " + "\nSPEC §7: ".join(coverage.lines(verdict))
     print(table)
     write_json(out / "fit_force_recovery.json", summary)
     (out / "fit_force_recovery.md").write_text(table + "\n")
