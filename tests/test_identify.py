@@ -273,6 +273,41 @@ def test_fixing_the_gauge_makes_it_unique():
     assert not res.warnings
 
 
+QUADRATIC = Model(
+    name="quadratic", param_names=("a", "b1", "b2", "x0"), initial_names=("x0",),
+    state_names=("x",),
+    vector_field=lambda p, x, w: (-p["a"] * x[0] + p["b1"] * w[0] + p["b2"] * w[0] ** 2,),
+    initial_state=lambda p: (p["x0"],), output=lambda p, x: x[0], input_name="u",
+    output_name="y", input_unit="V", output_unit="V", input_sampling="linear",
+    defaults=(ParamSpec("a", 1.5, 0.0, math.inf), ParamSpec("b1", 1.0),
+              ParamSpec("b2", 0.1, 0.0, math.inf), ParamSpec("x0", 0.0, fixed=True)),
+    gauge="none",
+)  # fmt: skip
+
+
+def test_a_parameter_that_ends_at_its_bound_is_held_there_for_the_others_error_bars():
+    # The data's b2 = -0.3 lies outside b2 >= 0: the constrained optimum is b2 = 0, reached
+    # as z -> -inf. There b2 has no symmetric error bar, and the others' must be those of the
+    # same fit with b2 fixed at 0 (counted out of the degrees of freedom too). Before, b2
+    # counted as free: a zero-scaled column (every bar infinite, a PI fit) or, at exactly 0,
+    # bars widened by a direction the bound forbids.
+    t = np.arange(0, 5.0, 1e-2)
+    u = np.sin(3 * t) + np.sin(0.7 * t)
+    y = predict(QUADRATIC, dict(a=2.0, b1=1.0, b2=-0.3, x0=0.0), Record(t, u))
+    y = y + 0.01 * np.random.default_rng(0).standard_normal(t.size)
+    free = fit(QUADRATIC, [Record(t, u, y)], None, FAST)
+    held = fit(QUADRATIC, [Record(t, u, y)], dict(b2=ParamSpec("b2", 0.0, fixed=True)), FAST)
+    assert free.converged and free.at_bound == {"b2": "lower"} and held.at_bound == {}
+    assert math.isnan(free.std_errors["b2"]) and free.scalar_params()["b2"] <= 1e-6
+    assert any("b2 at its lower bound 0" in w for w in free.warnings), free.warnings
+    # both stop within ftol of the same minimum in cost, so within about sqrt(ftol) in x
+    tol = math.sqrt(FAST.ftol)
+    for n in ("a", "b1"):
+        assert free.scalar_params()[n] == pytest.approx(held.scalar_params()[n], rel=tol)
+        assert free.std_errors[n] == pytest.approx(held.std_errors[n], rel=tol)
+    assert not any("rank deficient" in w for w in free.warnings)
+
+
 @pytest.mark.slow  # the CLI's twin runs by default (test_hostile_identify)
 def test_non_convergence_is_said():
     t = np.arange(0, 4.0, 2e-3)

@@ -128,8 +128,9 @@ def run_fit(args: argparse.Namespace) -> int:
     print("  | parameter | value | std error |")
     print("  |---|---|---|")
     for n, v in res.scalar_params().items():
-        se = res.std_errors.get(n)
-        print(f"  | {n} | {v:.6g} | {'fixed' if se is None else f'{se:.3g}'} |")
+        se, side = res.std_errors.get(n), res.at_bound.get(n)
+        what = "fixed" if se is None else f"at its {side} bound" if side else f"{se:.3g}"
+        print(f"  | {n} | {v:.6g} | {what} |")
     if "physical_params" in summary:
         phys = ", ".join(f"{k} = {_number(v)}" for k, v in summary["physical_params"].items())
         print(f"  physical parameters (no error bars): {phys}")

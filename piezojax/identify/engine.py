@@ -61,8 +61,10 @@ _DEFAULT_OPTIONS = FitOptions()
 @dataclasses.dataclass(frozen=True)
 class FitResult:
     """What a fit found. ``params``: every parameter (initial-state ones as lists, one value per
-    record); ``std_errors``: free parameters only (``None`` for fixed ones); ``correlation``
-    over ``free_names`` (initial states of several records are suffixed ``[r]``)."""
+    record); ``std_errors``: free parameters only (``None`` for fixed ones, NaN for those in
+    ``at_bound``: free parameters that ended at a bound, ``"lower"`` or ``"upper"``, held there
+    for the others' error bars, ``statistics.AT_BOUND``); ``correlation`` over ``free_names``
+    (initial states of several records are suffixed ``[r]``)."""
 
     model: str
     gauge: str
@@ -85,6 +87,7 @@ class FitResult:
     start_costs: np.ndarray
     warnings: tuple[str, ...]
     near_null: str
+    at_bound: dict[str, str] = dataclasses.field(default_factory=dict)
 
     def as_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
@@ -198,6 +201,7 @@ def _result(prob: Problem, run: _Run, t_start: float) -> tuple[FitResult, list[s
         start_costs=run.costs,
         warnings=tuple(head + stats["warnings"] + stats["collinear"]),
         near_null=stats["near_null"],
+        at_bound=dict(stats.get("at_bound", {})),
     )
     return result, head + stats["collinear"]
 

@@ -80,9 +80,40 @@ class _Unavailable(Exception):
     """The statistics cannot be computed in finite numbers; the argument says why."""
 
 
-def _scaled_jacobian(prob: Problem, x: np.ndarray, names: list[str]):
+#: A free parameter whose distance to a bound is at most this fraction of its initial distance
+#: (of the interval, with both bounds) ended at that bound: the optimiser drove it there
+#: (z → −∞ in the unconstrained coordinate, where it no longer moves x). Its estimate is
+#: one-sided, with no symmetric error bar, and the others' bars are computed with it held there,
+#: as for a fixed parameter; otherwise its near-zero column (scaled by |x|) made the whole
+#: Jacobian rank deficient and every error bar infinite (a Prandtl-Ishlinskii fit whose weights
+#: go to 0).
+AT_BOUND = 1e-6
+
+
+def at_bound(prob: Problem, x: np.ndarray) -> dict[str, str]:
+    """The free entries of ``x`` (by label) that ended at a bound: ``"lower"`` or ``"upper"``."""
+    out, i = {}, 0
+    labels = prob.free_labels()
+    for n, size in zip(prob.free, prob.sizes, strict=True):
+        sp = prob.specs[n]
+        lo, hi = sp.lower, sp.upper
+        for v in np.asarray(x[i : i + size], float):
+            if math.isfinite(lo) and math.isfinite(hi):
+                width_lo = width_hi = hi - lo
+            else:
+                width_lo = width_hi = abs(sp.value - (lo if math.isfinite(lo) else hi))
+            if math.isfinite(lo) and v - lo <= AT_BOUND * width_lo:
+                out[labels[i]] = "lower"
+            elif math.isfinite(hi) and hi - v <= AT_BOUND * width_hi:
+                out[labels[i]] = "upper"
+            i += 1
+    return out
+
+
+def _scaled_jacobian(prob: Problem, x: np.ndarray, names: list[str], n_free: int):
     """The Jacobian scaled by the parameters $J\\,\\operatorname{diag}(|x|)$ (1 for a zero
-    parameter), the scale and $\\hat\\sigma^2$; ``_Unavailable`` where they are not finite."""
+    parameter), the scale and $\\hat\\sigma^2$ = SSR/(n − ``n_free``), the parameters at a
+    bound not counted; ``_Unavailable`` where they are not finite."""
     J = np.asarray(jax.jacfwd(prob.error)(jnp.asarray(x)))  # (n_all, p), output units
     e = np.asarray(prob.error(jnp.asarray(x)))
     p = x.size
@@ -92,7 +123,7 @@ def _scaled_jacobian(prob: Problem, x: np.ndarray, names: list[str]):
                            f"{', '.join(bad)} ({_where_nonfinite(prob, x)}); {ADVICE}")  # fmt: skip
     scale = np.where(np.abs(x) > 0, np.abs(x), 1.0)
     with np.errstate(over="ignore", invalid="ignore"):
-        sigma2 = float(e @ e) / max(prob.n - p, 1)
+        sigma2 = float(e @ e) / max(prob.n - n_free, 1)
         Js = J * scale[None, :]
     if not math.isfinite(sigma2):
         raise _Unavailable("the residual's sum of squares overflows float64 at the optimum "
@@ -175,22 +206,53 @@ def statistics(prob: Problem, x: np.ndarray, opts: FitOptions) -> dict[str, Any]
     (``failure``: the parameters whose Jacobian columns are not finite, an overflow, an SVD
     that failed)."""
     names = prob.free_labels()
-    try:
-        Js, scale, sigma2 = _scaled_jacobian(prob, x, names)
-        S, Vt = _svd(Js)
-        se, corr, rank_deficient = _error_bars(S, Vt, sigma2, scale, names)
-    except _Unavailable as why:
-        return no_statistics(prob, x.size, str(why))
-    cond = float(S[0] / S[-1]) if S[-1] > 0 else math.inf
+    p = x.size
+    bounded = at_bound(prob, x)
+    keep = [i for i, n in enumerate(names) if n not in bounded]
+    inner = [names[i] for i in keep]
     warns: list[str] = []
+    if bounded:
+        groups: dict[tuple[str, float], list[str]] = {}
+        for n, side in bounded.items():
+            groups.setdefault((side, _bound(prob, n, side)), []).append(n)
+        where = "; ".join(f"{', '.join(ns)} at {'its' if len(ns) == 1 else 'their'} {side} "
+                          f"bound {b:g}" for (side, b), ns in groups.items())  # fmt: skip
+        est, it = ("A one-sided estimate", "it") if len(bounded) == 1 else (
+            "One-sided estimates", "them")  # fmt: skip
+        warns.append(f"ended at a bound: {where}. {est} with no error bar (NaN); the other error "
+                     f"bars are computed with {it} held there, as if fixed (fix {it}, or drop "
+                     f"{it} from the model, to say so)")  # fmt: skip
+    se, corr = np.full(p, np.nan), np.full((p, p), np.nan)
+    if not keep:
+        std = _with_fixed(prob, dict(zip(names, se.tolist(), strict=True)))
+        return dict(names=names, std_errors=std, correlation=corr, singular_values=np.zeros(0),
+                    condition_number=math.nan, near_null="", collinear=[], warnings=warns,
+                    at_bound=bounded)  # fmt: skip
+    try:
+        Js, scale, sigma2 = _scaled_jacobian(prob, x, names, len(keep))
+        S, Vt = _svd(Js[:, keep])
+        se_k, corr_k, rank_deficient = _error_bars(S, Vt, sigma2, scale[keep], inner)
+    except _Unavailable as why:
+        out = no_statistics(prob, p, str(why))
+        out["at_bound"] = bounded
+        return out
+    se[keep] = se_k
+    corr[np.ix_(keep, keep)] = corr_k
+    cond = float(S[0] / S[-1]) if S[-1] > 0 else math.inf
     if rank_deficient:
         warns.append("the Jacobian is rank deficient: a gauge or a parameter the data do not "
                      "determine is left free; fix it (see near_null)")  # fmt: skip
     std = _with_fixed(prob, dict(zip(names, [float(s) for s in se], strict=True)))
     return dict(names=names, std_errors=std, correlation=corr, singular_values=S / S[0],
-                condition_number=cond, near_null=_near_null(S, Vt, names),
-                collinear=_collinear(corr, names, opts.correlation_warning),
-                warnings=warns)  # fmt: skip
+                condition_number=cond, near_null=_near_null(S, Vt, inner),
+                collinear=_collinear(corr_k, inner, opts.correlation_warning),
+                warnings=warns, at_bound=bounded)  # fmt: skip
 
 
-__all__ = ["ADVICE", "first_nonfinite", "no_statistics", "nonfinite_loss", "statistics"]
+def _bound(prob: Problem, label: str, side: str) -> float:
+    sp = prob.specs[label.split("[")[0]]
+    return sp.lower if side == "lower" else sp.upper
+
+
+__all__ = ["ADVICE", "AT_BOUND", "at_bound", "first_nonfinite", "no_statistics", "nonfinite_loss",
+           "statistics"]  # fmt: skip
