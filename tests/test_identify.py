@@ -227,7 +227,7 @@ def test_two_records_of_different_lengths_share_parameters_and_own_initial_state
 @pytest.mark.slow
 def test_noisy_fit_error_bars_cover_the_truth():
     """1 % white output noise: every identifiable parameter within 3 reported sigma (one seed;
-    the 9-of-10 2-sigma study is experiments/fit_force_recovery.py)."""
+    the 50-seed coverage study of SPEC §7 is experiments/fit_force_recovery.py)."""
     t = np.arange(0, 6.0, 2e-3)
     u = multisine(t, amplitude=60.0)
     truth = force_truth(3)
