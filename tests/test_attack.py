@@ -53,6 +53,14 @@ def test_knot_spline_values_rates_and_exact_bounds():
         tt = jnp.linspace(0, 5.0, 5001)
         assert float(jnp.max(jnp.abs(KnotDisturbance(k, jnp.asarray(0.05)).value(tt)))) <= m
     assert n_knots(5.0, 0.05) == 101 and n_knots(5.01, 0.05) == 102
+    # the degenerate rays: zero stays zero (it was NaN), a constant meets the amplitude bound,
+    # and both have finite gradients
+    zero, const = jnp.zeros(5), jnp.full(5, -0.25)
+    np.testing.assert_array_equal(project(zero, 3.0, 30.0, 0.05), np.zeros(5))
+    np.testing.assert_allclose(project(const, 3.0, 30.0, 0.05), np.full(5, -3.0), rtol=1e-15)
+    for ray in (zero, const):
+        g = jax.grad(lambda x: jnp.sum(project(x, 3.0, 30.0, 0.05) ** 2))(ray)
+        assert np.all(np.isfinite(np.asarray(g)))
 
 
 def test_bisection_brackets_a_monotone_threshold():

@@ -82,8 +82,12 @@ def project(raw: Array, bound: ArrayLike, rate_bound: ArrayLike, spacing: float)
     through ``raw`` (module docstring)."""
     m = jnp.max(jnp.abs(raw))
     r = jnp.max(jnp.abs(jnp.diff(raw))) / spacing
-    tiny = jnp.finfo(raw.dtype).tiny
-    return raw * jnp.minimum(bound / jnp.maximum(m, tiny), rate_bound / jnp.maximum(r, tiny))
+    # a zero ray stays zero and a constant one has no rate to bound: the unused factor is inf
+    # through `where` on safe divisors (bound/tiny overflowed, and 0·inf made every knot NaN)
+    by_m = jnp.where(m > 0, bound / jnp.where(m > 0, m, 1), jnp.inf)
+    by_r = jnp.where(r > 0, rate_bound / jnp.where(r > 0, r, 1), jnp.inf)
+    scale = jnp.minimum(by_m, by_r)
+    return jnp.where(jnp.isfinite(scale), raw * jnp.where(jnp.isfinite(scale), scale, 0), 0)
 
 
 def random_raw(key: Array, n: int, spacing: float, dtype=None, n_sines: int = 16,
