@@ -289,17 +289,25 @@ def test_a_config_read_from_a_pipe_is_read_once(tmp_path):
     os.mkfifo(fifo)
     text = PAPER.read_bytes()
 
-    def feed():  # the bytes, then nothing to a second reader (as a pipe would: no hang)
-        for data in (text, b""):
-            with open(fifo, "wb") as f:
-                f.write(data)
+    def feed():  # one writer, once, as the shell's <(...)
+        with open(fifo, "wb") as f:
+            f.write(text)
+
+    done = threading.Event()
+
+    def watchdog():  # a second read would wait for a writer for ever: end it with EOF instead
+        if not done.wait(20.0):
+            os.close(os.open(fifo, os.O_WRONLY | os.O_NONBLOCK))
 
     writer = threading.Thread(target=feed, daemon=True)
+    guard = threading.Thread(target=watchdog, daemon=True)
     writer.start()
-    config, source = cli_common.load(fifo)
-    with open(fifo, "rb"):  # release the writer's second open
-        pass
-    writer.join()
+    guard.start()
+    try:
+        config, source = cli_common.load(fifo)
+    finally:
+        done.set()
+    writer.join(20.0)
     assert source == text and config.settings.t_end == 10.0
 
 
