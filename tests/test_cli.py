@@ -309,6 +309,9 @@ def test_a_config_read_from_a_pipe_is_read_once(tmp_path):
         done.set()
     writer.join(20.0)
     assert source == text and config.settings.t_end == 10.0
+    # a pipe has no folder: its relative paths start from the current directory
+    assert cli_common.config_folder(fifo) == pathlib.Path.cwd()
+    assert cli_common.config_folder(PAPER) == PAPER.resolve().parent
 
 
 @pytest.fixture

@@ -195,11 +195,18 @@ def _dtype_of(raw: dict) -> str:
     return dtype if isinstance(dtype, str) else "float64"
 
 
+def config_folder(path: pathlib.Path) -> pathlib.Path:
+    """The folder that a configuration's relative paths start from: the file's, or the current
+    directory for one with no folder of its own (a pipe such as ``<(...)``)."""
+    path = pathlib.Path(path)
+    return path.resolve().parent if path.is_file() else pathlib.Path.cwd()
+
+
 def load(path: pathlib.Path) -> tuple[Config, bytes]:
     """A configuration and its bytes, the file read once (so a pipe works too), float64
     enabled in JAX first when the file asks for it."""
     raw, source = read_raw(path)
-    return parse_config(raw, pathlib.Path(path).resolve().parent), source
+    return parse_config(raw, config_folder(path)), source
 
 
 def output_dir(args: argparse.Namespace, *inputs: pathlib.Path | None) -> OutputDir:

@@ -23,6 +23,7 @@ from piezojax.cli.common import (
     FORCE,
     OUT,
     arg,
+    config_folder,
     copy_config,
     output_dir,
     read_raw,
@@ -53,7 +54,7 @@ def run_export(args: argparse.Namespace) -> int:
         if not jax.config.jax_enable_x64:  # the tolerances are derived in float64, whatever dtype
             jax.config.update("jax_enable_x64", True)
         raw, source = read_raw(args.config)
-        config = parse_config(raw, args.config.resolve().parent)
+        config = parse_config(raw, config_folder(args.config))
         check_exportable(config)
         staged = output_dir(args, args.config)
     start = time.perf_counter()

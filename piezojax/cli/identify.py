@@ -34,6 +34,7 @@ from piezojax.cli.common import (
     NO_FIGURES,
     OUT,
     arg,
+    config_folder,
     error,
     output_dir,
     path_arg,
@@ -69,7 +70,7 @@ def run_fit(args: argparse.Namespace) -> int:
     with clock.phase("parse"):
         raw, source = read_config_bytes(args.config)  # once: a pipe works too
         _enable_x64(fit_dtype_of(raw))
-        cfg = parse_fit_config(raw, base=pathlib.Path(args.config).resolve().parent)
+        cfg = parse_fit_config(raw, base=config_folder(args.config))
         d = cfg.data
         path = args.data or d.file
         rec = cfg.record(path)

@@ -31,6 +31,7 @@ from piezojax.cli.common import (
     NO_PROGRESS,
     OUT,
     arg,
+    config_folder,
     copy_config,
     output_dir,
     read_raw,
@@ -97,7 +98,7 @@ def run_sweep_command(args: argparse.Namespace) -> int:
     _initialize_distributed(args)  # first: parsing the config starts JAX's backend
     with clock.phase("parse"):
         raw, source = read_raw(args.config)
-        config, spec = parse_sweep_config(raw, args.config.resolve().parent)
+        config, spec = parse_sweep_config(raw, config_folder(args.config))
         if args.limit is not None and args.limit < 1:
             raise ConfigError(f"--limit must be >= 1, got {args.limit}")
         writer = jax.process_index() == 0
@@ -191,7 +192,7 @@ def run_attack_command(args: argparse.Namespace) -> int:
     clock = timings(args)
     with clock.phase("parse"):
         raw, source = read_raw(args.config)
-        config, spec, do_random = parse_attack_config(raw, args.config.resolve().parent)
+        config, spec, do_random = parse_attack_config(raw, config_folder(args.config))
         staged = output_dir(args, args.config)
     p, sc, s = config.params, config.scenario, config.settings
     budget = spec.starts * spec.iterations

@@ -26,6 +26,7 @@ from piezojax.cli.common import (
     NO_FIGURES,
     NO_PROGRESS,
     OUT,
+    config_folder,
     copy_config,
     output_dir,
     read_raw,
@@ -68,7 +69,7 @@ def run_tune_command(args: argparse.Namespace) -> int:
     clock = timings(args)
     with clock.phase("parse"):
         raw, source = read_raw(args.config)
-        base = args.config.resolve().parent  # relative fit paths start here
+        base = config_folder(args.config)  # relative fit paths start here
         config, spec, _ = parse_tune_config(raw, base)
         staged = output_dir(args, args.config)
     s = config.settings
