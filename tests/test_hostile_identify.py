@@ -187,6 +187,21 @@ def test_spreadsheet_csv_with_bom_and_crlf_is_read(tmp_path):
     np.testing.assert_array_equal(rec.u, u)
 
 
+@pytest.mark.parametrize("sep, point", [(";", ","), ("\t", ","), ("\t", ".")])
+def test_a_decimal_comma_locale_spreadsheet_csv_is_read(tmp_path, sep, point):
+    # what a spreadsheet in a decimal-comma locale saves: semicolons (or tabs), 1,5 for 1.5
+    t, u, y = force_record(50)
+    lines = [sep.join(HEADER)] + [sep.join(f"{v:.17g}".replace(".", point) for v in row)
+                                  for row in zip(t, u, y, strict=True)]  # fmt: skip
+    path = tmp_path / "locale.csv"
+    path.write_bytes(("\ufeff" + "\r\n".join(lines) + "\r\n").encode())
+    rec = load_record(path, time="time_s", input="voltage_V", output="force_mN", units=UNITS,
+                      model_units=UNITS)  # fmt: skip
+    np.testing.assert_array_equal(rec.t, t)
+    np.testing.assert_array_equal(rec.u, u)
+    np.testing.assert_array_equal(rec.y, y)
+
+
 @pytest.mark.parametrize("header, needle", [
     (["time_s", "voltage_V", "force_mN", "voltage_V"], "'voltage_V' appears twice in the header "
      "(columns 2 and 4)"),

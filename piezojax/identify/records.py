@@ -88,19 +88,27 @@ def _read_csv(path: pathlib.Path, header_only: bool = False) -> tuple[list[str],
     """The header (names stripped) and the rows of a CSV file.
 
     UTF-8, with or without the byte-order mark a spreadsheet writes (``utf-8-sig``), and any
-    line ends (LF, CRLF, CR). Raises :class:`FitError` naming the file when it is empty, is not
-    UTF-8 text (a binary or Latin-1 file) or not CSV, and when two columns share a name (which
-    one would be read is ambiguous; empty names, as trailing commas make, are not compared).
+    line ends (LF, CRLF, CR). Comma-separated, or as a spreadsheet in a decimal-comma locale
+    saves it: separated by semicolons (or tabs) with a decimal comma, which is read as a point.
+    Raises :class:`FitError` naming the file when it is empty, is not UTF-8 text (a binary or
+    Latin-1 file) or not CSV, and when two columns share a name (which one would be read is
+    ambiguous; empty names, as trailing commas make, are not compared).
     """
     try:
         with path.open(newline="", encoding="utf-8-sig") as fh:
-            reader = csv.reader(fh)
+            first = fh.readline()
+            fh.seek(0)
+            # the header decides: a line with no comma but semicolons (or tabs) is that locale's
+            delimiter = next((d for d in ";\t" if "," not in first and d in first), ",")
+            reader = csv.reader(fh, delimiter=delimiter)
             try:
                 header = [h.strip() for h in next(reader)]
             except StopIteration:
                 raise FitError(f"{path}: empty file (a header line and data rows are "
                                "needed)") from None  # fmt: skip
             rows = [] if header_only else list(reader)
+            if delimiter != ",":  # its decimal separator is a comma
+                rows = [[c.replace(",", ".") for c in row] for row in rows]
     except UnicodeDecodeError as err:
         raise FitError(f"{path}: not a UTF-8 text file (byte 0x{err.object[err.start]:02x} at "
                        f"offset {err.start} cannot be decoded); give a CSV file saved as "
