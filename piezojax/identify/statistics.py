@@ -234,7 +234,7 @@ def statistics(prob: Problem, x: np.ndarray, opts: FitOptions) -> dict[str, Any]
         se_k, corr_k, rank_deficient = _error_bars(S, Vt, sigma2, scale[keep], inner)
     except _Unavailable as why:
         out = no_statistics(prob, p, str(why))
-        out["at_bound"] = bounded
+        out.update(at_bound=bounded, warnings=warns)
         return out
     se[keep] = se_k
     corr[np.ix_(keep, keep)] = corr_k
