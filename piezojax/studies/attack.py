@@ -82,12 +82,12 @@ def project(raw: Array, bound: ArrayLike, rate_bound: ArrayLike, spacing: float)
     through ``raw`` (module docstring)."""
     m = jnp.max(jnp.abs(raw))
     r = jnp.max(jnp.abs(jnp.diff(raw))) / spacing
-    # a zero ray stays zero and a constant one has no rate to bound: the unused factor is inf
-    # through `where` on safe divisors (bound/tiny overflowed, and 0·inf made every knot NaN)
+    # a constant ray has no rate to bound (its factor is inf) and a zero ray stays zero (both
+    # are): safe divisors under `where`, as bound/tiny overflowed and 0·inf made every knot NaN
     by_m = jnp.where(m > 0, bound / jnp.where(m > 0, m, 1), jnp.inf)
     by_r = jnp.where(r > 0, rate_bound / jnp.where(r > 0, r, 1), jnp.inf)
     scale = jnp.minimum(by_m, by_r)
-    return jnp.where(jnp.isfinite(scale), raw * jnp.where(jnp.isfinite(scale), scale, 0), 0)
+    return raw * jnp.where(jnp.isfinite(scale), scale, 0)
 
 
 def random_raw(key: Array, n: int, spacing: float, dtype=None, n_sines: int = 16,
@@ -311,9 +311,9 @@ def without_attacker(params: LoopParams, scenario: Scenario, settings: SimSettin
 
 def bisect(search, spec: AttackSpec, log=None) -> dict:
     """The smallest bound at which ``search(bound) -> dict(broken, ...)`` breaks the barrier:
-    bracket from ``spec.bound`` (doubling until broken, at most ``max_doublings``; halving the
-    lower end is not needed: D = 0 is the undisturbed loop, which ``without_attacker`` checks first),
-    then ``bisection_steps`` halvings.
+    bracket from ``spec.bound`` (doubling until broken, at most ``max_doublings``; the lower
+    end is D = 0, the loop without the attacker, which must hold: check it first with
+    ``without_attacker``, as the CLI does), then ``bisection_steps`` halvings.
     Returns ``threshold`` (the smallest breaking bound found; inf if none), ``held_below``
     (the largest bound tested that held), every evaluation in ``history`` and the worst result
     at the threshold in ``at_threshold``."""
